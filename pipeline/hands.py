@@ -53,6 +53,18 @@ Card format (every key is checked; a name the MJCF lacks fails with the names it
     pos = [0.0, 0.0, 0.0]
     normal = [1.0, 0.0, 0.0]                # optional: the site's z axis
 
+    [wrist]                                 # optional: fixed values of the wrist joints
+    rh_WRJ2 = 0.0                           # radians (whatever the MJCF's angle unit) or metres
+
+A palm nested under a forearm or wrist (MuJoCo Menagerie's Shadow hand: forearm -> wrist
+joints -> palm) is re-rooted: the wrist joints (the joints of the palm and of its
+ancestors) are set to their ``[wrist]`` values (default: their reference, ``qpos0``), the
+palm's subtree moves under ``<worldbody>`` at the palm's world pose in that configuration,
+and the ancestors (their geoms, sites and other children) and the wrist joints are
+removed: the free joint ``palm_free`` replaces the wrist. Actuators, tendons, sensors,
+equalities and contact pairs/excludes that refer to a removed element are dropped, and so
+are keyframes (their qpos no longer fits); an INFO log lists everything removed.
+
 The independent DOFs are the joints that follow no other joint, in MJCF order; each DOF
 is named after that (driver) joint.
 """
@@ -117,6 +129,7 @@ _KNOWN_KEYS = set(_REQUIRED_KEYS) | set(_STAGE_TABLES) | {
     "couplings",
     "eigengrasps",
     "sites",
+    "wrist",
 }
 
 
@@ -165,6 +178,8 @@ class HandCard:
     eigengrasp_origin: tuple[float, ...] | None
     eigengrasp_vectors: tuple[tuple[float, ...], ...] | None
     sites: tuple[CardSite, ...]
+    wrist: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Fixed values of the wrist joints a nested palm is re-rooted at (radians or metres)."""
     raw: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
     """The whole parsed TOML, for stage tables such as ``[optimize]``."""
 
@@ -318,6 +333,17 @@ def read_card(path: Path | str) -> HandCard:
         pos = _vector3(path, f"sites[{i}].pos", entry["pos"])
         sites.append(CardSite(str(entry["name"]), str(entry["body"]), pos, normal))
 
+    wrist_raw = raw.get("wrist", {})
+    if not isinstance(wrist_raw, dict):
+        raise _card_error(path, "'wrist' must be a table wrist joint -> fixed value",
+                          "write [wrist] joint_name = 0.0 (radians or metres)")
+    wrist = {}
+    for key, value in wrist_raw.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise _card_error(path, f"wrist.{key} = {value!r} is not a finite number",
+                              "give the joint's fixed value in radians (hinge) or metres (slide)")
+        wrist[str(key)] = float(value)
+
     return HandCard(
         path=path,
         name=str(raw["name"]),
@@ -337,6 +363,7 @@ def read_card(path: Path | str) -> HandCard:
         eigengrasp_origin=origin,
         eigengrasp_vectors=vectors,
         sites=tuple(sites),
+        wrist=wrist,
         raw=raw,
     )
 
@@ -356,13 +383,243 @@ def _subtree_bodies(body: mujoco.MjsBody) -> list[mujoco.MjsBody]:
     return out
 
 
-def _build_spec(card: HandCard) -> mujoco.MjSpec:
-    """Parses the card's MJCF and adds the free joint, card sites, couplings and actuators.
+# Where each referencing element keeps the names it refers to, by element kind.
+_TRN_KIND = {
+    mujoco.mjtTrn.mjTRN_JOINT: "joint",
+    mujoco.mjtTrn.mjTRN_JOINTINPARENT: "joint",
+    mujoco.mjtTrn.mjTRN_TENDON: "tendon",
+    mujoco.mjtTrn.mjTRN_SITE: "site",
+    mujoco.mjtTrn.mjTRN_SLIDERCRANK: "site",
+    mujoco.mjtTrn.mjTRN_BODY: "body",
+}
+_OBJ_KIND = {
+    mujoco.mjtObj.mjOBJ_BODY: "body",
+    mujoco.mjtObj.mjOBJ_XBODY: "body",
+    mujoco.mjtObj.mjOBJ_JOINT: "joint",
+    mujoco.mjtObj.mjOBJ_GEOM: "geom",
+    mujoco.mjtObj.mjOBJ_SITE: "site",
+    mujoco.mjtObj.mjOBJ_CAMERA: "camera",
+    mujoco.mjtObj.mjOBJ_TENDON: "tendon",
+    mujoco.mjtObj.mjOBJ_ACTUATOR: "actuator",
+}
+_EQ_KIND = {
+    mujoco.mjtEq.mjEQ_CONNECT: "body",
+    mujoco.mjtEq.mjEQ_WELD: "body",
+    mujoco.mjtEq.mjEQ_JOINT: "joint",
+    mujoco.mjtEq.mjEQ_TENDON: "tendon",
+}
+_WRAP_KIND = {
+    mujoco.mjtWrap.mjWRAP_JOINT: "joint",
+    mujoco.mjtWrap.mjWRAP_SITE: "site",
+    mujoco.mjtWrap.mjWRAP_SPHERE: "geom",
+    mujoco.mjtWrap.mjWRAP_CYLINDER: "geom",
+}
+
+
+def _element_name(reference) -> str:
+    """The name behind a reference that is a name, an element or None."""
+    if reference is None or isinstance(reference, str):
+        return reference or ""
+    return getattr(reference, "name", "") or ""
+
+
+def _references(element, kind: str) -> list[tuple[str, str]]:
+    """(kind, name) of every element that ``element`` (an actuator, tendon, ...) refers to."""
+    if kind == "actuator":
+        refs = [(_TRN_KIND.get(element.trntype, ""), element.target)]
+        refs += [("site", element.refsite), ("site", element.slidersite)]
+    elif kind == "tendon":
+        refs = []
+        for wrap in element.path:  # a wrap holds the elements themselves, not their names
+            refs.append((_WRAP_KIND.get(wrap.type, ""), _element_name(wrap.target)))
+            refs.append(("site", _element_name(wrap.sidesite)))
+    elif kind == "sensor":
+        refs = [(_OBJ_KIND.get(element.objtype, ""), element.objname),
+                (_OBJ_KIND.get(element.reftype, ""), element.refname)]
+    elif kind == "equality":
+        # A parsed MJCF leaves objtype unknown: the equality's type says what it connects.
+        obj = _OBJ_KIND.get(element.objtype, "") or _EQ_KIND.get(element.type, "")
+        refs = [(obj, element.name1), (obj, element.name2)]
+    elif kind == "contact exclude":
+        refs = [("body", element.bodyname1), ("body", element.bodyname2)]
+    else:  # contact pair
+        refs = [("geom", element.geomname1), ("geom", element.geomname2)]
+    return [(k, n) for k, n in refs if k and n]
+
+
+def _label(element, kind: str) -> str:
+    """A name for the log: the element's own, else what it connects."""
+    if element.name:
+        return element.name
+    if kind == "contact exclude":
+        return f"{element.bodyname1}-{element.bodyname2}"
+    if kind == "contact pair":
+        return f"{element.geomname1}-{element.geomname2}"
+    return f"({', '.join(n for _, n in _references(element, kind))})"
+
+
+def _drop_dangling(spec: mujoco.MjSpec, removed: dict[str, set[str]]) -> dict[str, list[str]]:
+    """Deletes every actuator, tendon, sensor, equality and contact pair/exclude of ``spec``
+    that refers to a removed element, until none is left (a dropped tendon drops its actuator).
+
+    Args:
+        spec: The model being edited.
+        removed: Element kind ("body", "joint", "geom", "site", "camera", "tendon",
+            "actuator") -> names that are (about to be) removed; grows with what is dropped.
+
+    Returns:
+        Kind -> labels of the dropped elements.
+    """
+    collections = {
+        "tendon": lambda: spec.tendons,
+        "actuator": lambda: spec.actuators,
+        "sensor": lambda: spec.sensors,
+        "equality": lambda: spec.equalities,
+        "contact exclude": lambda: spec.excludes,
+        "contact pair": lambda: spec.pairs,
+    }
+    dropped: dict[str, list[str]] = {}
+    changed = True
+    while changed:
+        changed = False
+        for kind, elements in collections.items():
+            for element in list(elements()):
+                if any(name in removed.get(k, ()) for k, name in _references(element, kind)):
+                    dropped.setdefault(kind, []).append(_label(element, kind))
+                    if element.name:
+                        removed.setdefault(kind, set()).add(element.name)
+                    spec.delete(element)
+                    changed = True
+    return dropped
+
+
+def _wrist_pose(card: HandCard, spec: mujoco.MjSpec, wrist_joints: list) -> tuple[np.ndarray, np.ndarray]:
+    """World position (3,) and quaternion (4,) of the palm with the wrist joints at the card's
+    ``[wrist]`` values (the others at their reference), from the MJCF as it is."""
+    names = [j.name for j in wrist_joints if j.name]
+    unknown = [n for n in card.wrist if n not in names]
+    if unknown:
+        raise UnknownNameError("wrist joint", unknown[0], names, f"{card.path} [wrist]")
+    try:
+        model = spec.compile()
+    except ValueError as exc:
+        raise SimulationError(f"hand MJCF {card.mjcf} (card {card.path}) does not compile: {exc}; "
+                              "fix the MJCF") from exc
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    for name, value in card.wrist.items():
+        joint = model.joint(name)
+        if int(joint.type[0]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+            raise _card_error(card.path, f"wrist joint '{name}' is a ball or free joint",
+                              "give [wrist] values only to hinge and slide joints")
+        low, high = joint.range
+        if model.jnt_limited[joint.id] and not low - 1e-12 <= value <= high + 1e-12:
+            raise _card_error(card.path, f"wrist.{name} = {value} is outside the joint range [{low}, {high}]",
+                              "give a value inside the range (radians or metres)")
+        data.qpos[joint.qposadr[0]] = value
+    mujoco.mj_kinematics(model, data)
+    palm_id = model.body(card.palm_body).id
+    return data.xpos[palm_id].copy(), data.xquat[palm_id].copy()
+
+
+def _reroot_palm(spec: mujoco.MjSpec, card: HandCard, palm: mujoco.MjsBody) -> str | None:
+    """Makes the palm a jointless child of the worldbody at its wrist pose (see the module doc).
+
+    Args:
+        spec: The hand's MJCF, edited in place.
+        card: The hand card (``palm_body``, ``wrist``).
+        palm: The palm body of ``spec``.
+
+    Returns:
+        A one-line account of what was removed, or None when the palm is already a
+        jointless child of the worldbody.
+
+    Raises:
+        UnknownNameError: ``[wrist]`` names a joint that is not a wrist joint.
+        HandCardError: A wrist value is outside its joint's range or the joint is not 1-DOF.
+        SimulationError: The MJCF does not compile as it is.
+    """
+    ancestors = []  # the palm's parent first
+    body = palm.parent
+    while body != spec.worldbody:
+        ancestors.append(body)
+        body = body.parent
+    wrist_joints = [j for b in (*reversed(ancestors), palm) for j in b.joints]
+    if not ancestors and not wrist_joints:
+        if card.wrist:
+            raise UnknownNameError("wrist joint", next(iter(card.wrist)), [], f"{card.path} [wrist]")
+        return None
+    target_pos, target_quat = _wrist_pose(card, spec, wrist_joints)
+
+    # Everything that goes: the wrist joints, the ancestors' own geoms, sites, cameras and
+    # lights, and the ancestors' other children (an arm's other links, say) with their subtrees.
+    on_chain = [*ancestors, palm]
+    side_bodies = [c for b in ancestors for c in b.bodies if not any(c == x for x in on_chain)]
+    gone_bodies = list(ancestors) + [d for c in side_bodies for d in _subtree_bodies(c)]
+    removed = {
+        "body": {b.name for b in gone_bodies if b.name},
+        "joint": {j.name for j in wrist_joints if j.name} | {j.name for c in gone_bodies[len(ancestors):]
+                                                           for j in c.joints if j.name},
+        "geom": {g.name for b in gone_bodies for g in b.geoms if g.name},
+        "site": {s.name for b in gone_bodies for s in b.sites if s.name},
+        "camera": {c.name for b in gone_bodies for c in b.cameras if c.name},
+    }
+    geom_count = sum(len(b.geoms) for b in gone_bodies)
+    dropped = _drop_dangling(spec, removed)
+
+    for joint in wrist_joints:
+        spec.delete(joint)
+    for child in side_bodies:
+        spec.delete(child)
+    for ancestor in ancestors:
+        for element in (*ancestor.geoms, *ancestor.sites, *ancestor.cameras, *ancestor.lights):
+            spec.delete(element)
+    for ancestor in ancestors:  # the parent first: its children move up to the grandparent
+        ancestor.to_frame()
+
+    # The palm's pose relative to the world is now that of whatever frames remain above it;
+    # compile once with the palm at identity to read them, then place the palm at the target.
+    palm.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    palm.pos, palm.quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
+    try:
+        trial = spec.compile()
+    except ValueError as exc:  # a reference kind the loader does not follow yet
+        raise SimulationError(f"hand MJCF {card.mjcf} (card {card.path}): re-rooting the palm left a "
+                              f"model that does not compile: {exc}; move the palm under <worldbody> "
+                              "in a copy of the MJCF") from exc
+    frame_id = trial.body(card.palm_body).id
+    frame_pos, frame_quat = trial.body_pos[frame_id], trial.body_quat[frame_id]
+    inverse = np.zeros(4)
+    mujoco.mju_negQuat(inverse, frame_quat)
+    local_pos, local_quat = np.zeros(3), np.zeros(4)
+    mujoco.mju_rotVecQuat(local_pos, target_pos - frame_pos, inverse)
+    mujoco.mju_mulQuat(local_quat, inverse, target_quat)
+    palm.pos, palm.quat = local_pos.tolist(), local_quat.tolist()
+
+    values = {j.name: card.wrist.get(j.name, "ref") for j in wrist_joints}
+    parts = [f"bodies {name_list(removed['body'])}" if removed["body"] else "",
+             f"joints {name_list(removed['joint'])}" if removed["joint"] else "",
+             f"{geom_count} geom(s)" if geom_count else "",
+             f"sites {name_list(removed['site'])}" if removed["site"] else ""]
+    plural = {"equality": "equalities"}
+    parts += [f"{plural.get(kind, kind + 's')} {name_list(labels)}" for kind, labels in dropped.items()]
+    chain = " > ".join(b.name for b in reversed(ancestors)) or "world"
+    return (f"hand card {card.path}: palm '{card.palm_body}' re-rooted from under {chain} with wrist "
+            f"joints at {values}; removed {'; '.join(p for p in parts if p)}")
+
+
+def _build_spec(card: HandCard, log_level: int = logging.INFO) -> mujoco.MjSpec:
+    """Parses the card's MJCF, re-roots a nested palm, adds the free joint, card sites,
+    couplings and actuators.
+
+    Args:
+        card: The hand card.
+        log_level: Level of the log line that lists what re-rooting removed.
 
     Raises:
         SimulationError: The MJCF cannot be parsed.
         UnknownNameError: The card names a body or joint the MJCF lacks.
-        HandCardError: The palm already has a joint, or a coupling contradicts the MJCF.
+        HandCardError: A wrist value or a coupling contradicts the MJCF.
     """
     try:
         spec = mujoco.MjSpec.from_file(str(card.mjcf))
@@ -374,18 +631,17 @@ def _build_spec(card: HandCard) -> mujoco.MjSpec:
     palm = spec.body(card.palm_body)
     if palm is None:
         raise UnknownNameError("palm body", card.palm_body, body_names, where)
-    if palm.parent.name != "world":
-        raise _card_error(
-            card.path,
-            f"palm body '{card.palm_body}' is nested under body '{palm.parent.name}' (a forearm or wrist?)",
-            "make the palm a child of <worldbody> in the MJCF: the palm pose is the hand's only wrist",
-        )
-    if palm.joints:
-        raise _card_error(
-            card.path,
-            f"palm body '{card.palm_body}' already has joint(s) {name_list(_names(palm.joints))}",
-            "remove them: the loader adds the free joint 'palm_free' itself",
-        )
+    account = _reroot_palm(spec, card, palm)
+    if spec.keys:
+        # A keyframe's qpos no longer fits once the palm gets its free joint; the pipeline
+        # sets qpos itself.
+        names = [k.name or f"#{i}" for i, k in enumerate(spec.keys)]
+        for key in list(spec.keys):
+            spec.delete(key)
+        account = (account or f"hand card {card.path}: removed") + f"; keyframes {name_list(names)}"
+    if account:
+        log.log(log_level, "%s", account)
+    body_names = _names(spec.bodies)
     palm.add_freejoint(name=FREE_JOINT)
 
     existing_sites = set(_names(spec.sites))
@@ -433,9 +689,11 @@ def _add_couplings(spec: mujoco.MjSpec, card: HandCard) -> None:
                     "make the card and the MJCF agree",
                 )
             continue
-        data = np.zeros(11)
+        # The data array's length varies across MuJoCo versions: fill the one it has.
+        equality = spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1=c.joint, name2=c.follows)
+        data = np.zeros(len(equality.data))
         data[:5] = poly
-        spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1=c.joint, name2=c.follows, data=data)
+        equality.data = data
 
 
 def _add_actuators(spec: mujoco.MjSpec, card: HandCard, hand_joints: list) -> None:
@@ -688,7 +946,7 @@ class Hand:
 
     def spec(self) -> mujoco.MjSpec:
         """A fresh MjSpec of :attr:`model` (free joint, sites, couplings included)."""
-        return _build_spec(self.card)
+        return _build_spec(self.card, log_level=logging.DEBUG)
 
     def joints_from_dofs(self, dofs: np.ndarray) -> np.ndarray:
         """(..., K) DOF values -> (..., J) joint values, radians."""

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import logging
+import re
+import shutil
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -21,11 +25,85 @@ has_menagerie = pytest.mark.skipif(not MENAGERIE_XML.is_file(), reason="Menageri
 EXPECTED_DOFS = {"human20": (20, 20), "allegro": (16, 16), "barrett": (4, 8)}
 
 HAND_NAMES = sorted(bundled_hands())
-CARDS = HAND_NAMES + ([str(FIXTURE_CARD)] if MENAGERIE_XML.is_file() else [])
+NESTED = "nested_allegro"
+"""Stands for Menagerie's Allegro with its palm under a forearm and two wrist joints."""
+CARDS = HAND_NAMES + ([str(FIXTURE_CARD), NESTED] if MENAGERIE_XML.is_file() else [])
+WRIST_VALUES = {"wrist_flex": 0.3, "wrist_dev": -0.2}
+
+
+def _write_nested_allegro(folder: Path) -> Path:
+    """Writes ``folder/hand.xml`` (and its mesh assets): Menagerie's Allegro, unchanged, with its
+    palm wrapped like Shadow's (forearm -> wrist body with hinge ``wrist_flex`` -> a frame ->
+    the palm with hinge ``wrist_dev``), plus everything that refers to the wrist: actuators on
+    both wrist joints and on a tendon through ``wrist_flex`` and ``ffj0``, a wrist sensor, an
+    equality between the wrist joints, an exclude forearm-palm and a keyframe."""
+    hinge = mujoco.mjtJoint.mjJNT_HINGE
+    hand_spec = mujoco.MjSpec.from_file(str(MENAGERIE_XML))
+    arm = mujoco.MjSpec()
+    arm.modelname = NESTED
+    arm.compiler.degree = False
+    arm.meshdir = "assets"
+    forearm = arm.worldbody.add_body(name="forearm", pos=[0.05, -0.02, 0.3], quat=[0.9, 0.1, 0.3, 0.2])
+    forearm.add_geom(name="forearm_shell", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.035, 0.1, 0],
+                     pos=[0, 0, -0.14])
+    forearm.add_site(name="forearm_marker")
+    wrist = forearm.add_body(name="wrist", pos=[0, 0, 0.02], quat=[0.8, 0, 0, 0.6])
+    wrist.add_joint(name="wrist_flex", type=hinge, axis=[0, 1, 0], range=[-0.5, 0.4])
+    wrist.add_geom(name="wrist_knuckle", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.015, 0, 0], mass=0.05)
+    frame = wrist.add_frame(pos=[0, 0, 0.03], quat=[0.9, 0.0, 0.1, 0.0])
+    # MuJoCo warns that an empty prefix may clash on saving; names are unique here.
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            palm = frame.attach_body(hand_spec.body("palm"), "", "")
+            palm.add_joint(name="wrist_dev", type=hinge, axis=[1, 0, 0], range=[-0.3, 0.3])
+            for joint in WRIST_VALUES:
+                arm.add_actuator(name=f"{joint}_servo", target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                                 ).set_to_position(kp=5.0)
+            tendon = arm.add_tendon(name="wrist_ff_tendon")
+            tendon.wrap_joint("wrist_flex", 1.0)
+            tendon.wrap_joint("ffj0", 0.5)
+            arm.add_actuator(name="tendon_motor", target="wrist_ff_tendon", trntype=mujoco.mjtTrn.mjTRN_TENDON)
+            arm.add_sensor(name="wrist_angle", type=mujoco.mjtSensor.mjSENS_JOINTPOS,
+                           objtype=mujoco.mjtObj.mjOBJ_JOINT, objname="wrist_flex")
+            arm.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1="wrist_dev", name2="wrist_flex")
+            arm.add_exclude(bodyname1="forearm", bodyname2="palm")
+            nq = arm.compile().nq
+            arm.add_key(name="home", qpos=np.zeros(nq))
+            xml = arm.to_xml()
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    (folder / "hand.xml").write_text(xml)
+    shutil.copytree(MENAGERIE_XML.parent / "assets", folder / "assets", dirs_exist_ok=True)
+    return folder / "hand.xml"
+
+
+def _nested_card(folder: Path, wrist: dict[str, float] | None = WRIST_VALUES, replace: tuple[str, str] = ("", ""),
+                 file_name: str = "card.toml") -> Path:
+    """A card for the nested Allegro: the Menagerie fixture's, with ``[wrist]`` values."""
+    if not (folder / "hand.xml").is_file():
+        _write_nested_allegro(folder)
+    text = FIXTURE_CARD.read_text()
+    text = re.sub(r'(?m)^mjcf = .*$', 'mjcf = "hand.xml"', text)
+    text = text.replace('name = "menagerie_allegro"', f'name = "{NESTED}"', 1).replace(*replace)
+    if wrist is not None:
+        text += "\n[wrist]\n" + "".join(f"{k} = {v}\n" for k, v in wrist.items())
+    card = folder / file_name
+    card.write_text(text)
+    return card
+
+
+@pytest.fixture(scope="module")
+def nested_card(tmp_path_factory) -> Path:
+    return _nested_card(tmp_path_factory.mktemp(NESTED))
 
 
 @pytest.fixture(scope="module", params=CARDS, ids=lambda c: Path(c).parent.name if c.endswith(".toml") else c)
 def hand(request) -> Hand:
+    if request.param == NESTED:
+        return load_hand(request.getfixturevalue("nested_card"))
     return load_hand(request.param)
 
 
@@ -42,7 +120,7 @@ def test_every_bundled_hand_is_in_the_paper_table():
 
 
 def test_dof_counts_match_the_paper(hand):
-    name = "allegro" if hand.name == "menagerie_allegro" else hand.name
+    name = "allegro" if hand.name in ("menagerie_allegro", NESTED) else hand.name
     dofs, joints = EXPECTED_DOFS[name]
     assert hand.num_dofs == dofs and len(hand.dof_names) == dofs
     assert hand.num_joints == joints
@@ -319,18 +397,128 @@ def test_card_with_wrong_eigengrasp_width_says_how_many_dofs(tmp_path):
         load_hand(_write_card(tmp_path, text))
 
 
-def test_card_whose_palm_is_nested_or_jointed_says_how_to_fix_it(tmp_path):
-    # The Allegro card, unchanged, beside an edited copy of its MJCF.
+def test_palm_under_a_jointless_body_or_with_its_own_joint_is_rerooted(tmp_path, caplog):
+    """The bundled Allegro, its palm wrapped in a plain body or given a hinge, loads as before."""
     card, mjcf = tmp_path / "card.toml", tmp_path / "hand.xml"
     card.write_text(bundled_hands()["allegro"].read_text())
     xml = (bundled_hands()["allegro"].parent / "hand.xml").read_text()
-    mjcf.write_text(xml.replace('<body name="palm" childclass="allegro">', '<body name="forearm"><body name="palm" childclass="allegro">')
-                    .replace("  </worldbody>", "  </body></worldbody>"))
-    with pytest.raises(HandCardError, match="nested under body 'forearm'.*worldbody"):
+    reference = load_hand("allegro")
+    opening = '<body name="palm" childclass="allegro">'
+    edits = {
+        "forearm": xml.replace(opening, f'<body name="forearm" pos="0 0 0.2"><geom size="0.02"/>{opening}')
+                      .replace("  </worldbody>", "  </body></worldbody>"),
+        "wrist": xml.replace(opening, f'{opening}<joint name="wrist" range="-1 1"/>'),
+    }
+    for removed, text in edits.items():
+        mjcf.write_text(text)
+        with caplog.at_level(logging.INFO, logger="contactgrasp.hands"):
+            hand = load_hand(card)
+        assert (hand.model.nq, hand.model.nv, hand.model.nu) == (reference.model.nq, reference.model.nv,
+                                                                 reference.model.nu)
+        assert hand.joint_names == reference.joint_names
+        assert hand.model.body_parentid[hand.palm_body_id] == 0
+        assert removed in caplog.text and "re-rooted" in caplog.text
+        caplog.clear()
+
+
+# --------------------------------------------------------------------------- a palm nested like Shadow's
+
+
+def _wrist_pose_as_written(mjcf: Path, values: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Palm world position and quaternion of the nested MJCF, compiled as it is, at ``values``."""
+    model = mujoco.MjModel.from_xml_path(str(mjcf))
+    data = mujoco.MjData(model)
+    for name, value in values.items():
+        data.qpos[model.joint(name).qposadr[0]] = value
+    mujoco.mj_kinematics(model, data)
+    return data.body("palm").xpos.copy(), data.body("palm").xquat.copy()
+
+
+@has_menagerie
+def test_nested_palm_loses_the_forearm_the_wrist_and_what_refers_to_them(nested_card, caplog):
+    with caplog.at_level(logging.INFO, logger="contactgrasp.hands"):
+        hand = load_hand(nested_card)
+    model = hand.model
+    original = mujoco.MjModel.from_xml_path(str(MENAGERIE_XML))
+    # 16 finger joints and the free palm: the two wrist hinges are gone.
+    assert hand.num_dofs == 16 and (model.nq, model.nv) == (16 + 7, 16 + 6)
+    assert model.body_parentid[hand.palm_body_id] == 0 and model.nbody == original.nbody
+    names = {kind: {mujoco.mj_id2name(model, kind, i) for i in range(count)}
+             for kind, count in [(mujoco.mjtObj.mjOBJ_BODY, model.nbody), (mujoco.mjtObj.mjOBJ_JOINT, model.njnt),
+                                 (mujoco.mjtObj.mjOBJ_GEOM, model.ngeom), (mujoco.mjtObj.mjOBJ_SITE, model.nsite),
+                                 (mujoco.mjtObj.mjOBJ_ACTUATOR, model.nu)]}
+    assert not {"forearm", "wrist"} & names[mujoco.mjtObj.mjOBJ_BODY]
+    assert not set(WRIST_VALUES) & names[mujoco.mjtObj.mjOBJ_JOINT]
+    assert not {"forearm_shell", "wrist_knuckle"} & names[mujoco.mjtObj.mjOBJ_GEOM]
+    assert "forearm_marker" not in names[mujoco.mjtObj.mjOBJ_SITE]
+    assert model.ngeom == original.ngeom
+    # Menagerie's own 16 servos and 5 excludes stay; everything on the wrist went.
+    assert model.nu == original.nu == 16 and not {"wrist_flex_servo", "tendon_motor"} & names[mujoco.mjtObj.mjOBJ_ACTUATOR]
+    assert (model.ntendon, model.nsensor, model.neq) == (0, 0, 0)
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home") == -1
+    assert model.nexclude == original.nexclude
+    log = caplog.text
+    for removed in ("forearm > wrist", "forearm_marker", "wrist_flex_servo", "wrist_dev_servo", "tendon_motor",
+                    "wrist_ff_tendon", "wrist_angle", "forearm-palm", "(wrist_dev, wrist_flex)", "home"):
+        assert removed in log, removed
+
+
+@has_menagerie
+def test_nested_palm_fingertips_are_where_the_original_hand_has_them(nested_card):
+    nested, original = load_hand(nested_card), load_hand(FIXTURE_CARD)
+    assert nested.joint_names == original.joint_names and nested.dof_names == original.dof_names
+    np.testing.assert_array_equal(nested.dof_lower, original.dof_lower)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        quat = rng.normal(size=4)
+        pos = rng.uniform(-0.3, 0.3, size=3)
+        dofs = rng.uniform(original.dof_lower, original.dof_upper)
+        a, b = _kinematics(nested, dofs, pos, quat), _kinematics(original, dofs, pos, quat)
+        np.testing.assert_allclose(a.site_xpos[nested.fingertip_site_ids], b.site_xpos[original.fingertip_site_ids],
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.site_xpos[nested.virtual_contact_site_ids],
+                                   b.site_xpos[original.virtual_contact_site_ids], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.xpos[nested.palm_body_id], pos, rtol=0, atol=1e-12)
+
+
+@has_menagerie
+def test_nested_palm_starts_at_its_pose_for_the_wrist_values(nested_card):
+    """qpos0 of palm_free is the palm's world pose in the MJCF at the card's wrist values
+    (at the joints' references when the card gives none)."""
+    mjcf = nested_card.parent / "hand.xml"
+    at_reference = _nested_card(nested_card.parent, wrist=None, file_name="reference_card.toml")
+    for values, card in [(WRIST_VALUES, nested_card), ({}, at_reference)]:
+        hand = load_hand(card)
+        start = hand.model.qpos0[hand.palm_qpos_adr : hand.palm_qpos_adr + 7]
+        pos, quat = _wrist_pose_as_written(mjcf, values)
+        np.testing.assert_allclose(start[:3], pos, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(abs(start[3:] @ quat), 1.0, rtol=0, atol=1e-9)
+    moved, _ = _wrist_pose_as_written(mjcf, WRIST_VALUES)
+    assert np.linalg.norm(moved - _wrist_pose_as_written(mjcf, {})[0]) > 1e-3  # the values matter
+
+
+@has_menagerie
+def test_nested_card_errors_name_what_exists(nested_card):
+    folder = nested_card.parent / "errors"
+    folder.mkdir(exist_ok=True)
+    shutil.copy(nested_card.parent / "hand.xml", folder / "hand.xml")
+    shutil.copytree(nested_card.parent / "assets", folder / "assets", dirs_exist_ok=True)
+    # A finger body the MJCF lacks: the bodies are listed.
+    card = _nested_card(folder, replace=('"ff_medial", "ff_distal"', '"ff_middle", "ff_distal"'))
+    with pytest.raises(UnknownNameError) as err:
         load_hand(card)
-    mjcf.write_text(xml.replace('<body name="palm" childclass="allegro">', '<body name="palm" childclass="allegro"><joint name="wrist"/>'))
-    with pytest.raises(HandCardError, match="already has joint.*wrist"):
+    assert "ff_middle" in str(err.value) and "ff_medial" in str(err.value) and "card.toml" in str(err.value)
+    # A palm body the MJCF lacks: the bodies, the forearm among them, are listed.
+    card = _nested_card(folder, replace=('palm_body = "palm"', 'palm_body = "hand"'))
+    with pytest.raises(UnknownNameError, match="'hand'.*forearm.*palm"):
         load_hand(card)
+    # A wrist value for a joint that is not a wrist joint, or outside the range.
+    with pytest.raises(UnknownNameError, match="wrist joint 'ffj0'.*wrist_dev, wrist_flex"):
+        load_hand(_nested_card(folder, wrist={"ffj0": 0.1}))
+    with pytest.raises(HandCardError, match=r"wrist.wrist_flex = 2.0 is outside the joint range"):
+        load_hand(_nested_card(folder, wrist={"wrist_flex": 2.0}))
+    with pytest.raises(HandCardError, match="wrist.wrist_flex = 'up' is not a finite number"):
+        load_hand(_nested_card(folder, wrist={"wrist_flex": '"up"'}))
 
 
 def test_dof_driven_by_a_motor_instead_of_a_servo_is_refused(tmp_path):
