@@ -108,7 +108,8 @@ def pair_signed_distance(
     """Signed distance of point ``i`` to geom ``geom_ids[i]``, for P (point, geom) pairs.
 
     The sparse twin of :func:`geom_signed_distance`: the optimizer culls pairs that cannot
-    matter (see :func:`geom_bounding_radius`) and evaluates only the rest.
+    matter (see :func:`geom_bounding_radius`) and evaluates only the rest. A pair list
+    evaluated at many configurations is faster as a :class:`GeomPairs`.
 
     Args:
         model: the MuJoCo model.
@@ -121,23 +122,66 @@ def pair_signed_distance(
         dist: (P,) signed distances, metres.
         grad: (P, 3) outward unit gradients in world frame.
     """
-    geom_ids = np.asarray(geom_ids, dtype=int).reshape(-1)
-    points = np.asarray(points, dtype=float).reshape(-1, 3)
-    rot = data.geom_xmat[geom_ids].reshape(-1, 3, 3)
-    local = np.einsum("pji,pj->pi", rot, points - data.geom_xpos[geom_ids])
-    dist = np.empty(len(points))
-    grad_local = np.empty_like(local)
-    types = model.geom_type[geom_ids]
-    sizes = model.geom_size[geom_ids]
-    for geom_type, function in _LOCAL_SDF.items():
-        rows = np.flatnonzero(types == geom_type)
-        if rows.size:
-            # The local SDFs take (N, G, 3) blocks with one size per geom column: a pair
-            # list is one row of P columns.
-            d, g = function(local[rows][None], sizes[rows])
-            dist[rows], grad_local[rows] = d[0], g[0]
-    grad = np.einsum("pij,pj->pi", rot, grad_local)
-    return dist, grad
+    return GeomPairs(model, geom_ids, points).evaluate(data)
+
+
+class GeomPairs:
+    """P fixed (world point, primitive geom) pairs, evaluated at many configurations.
+
+    The pairs are grouped by geom type once, here, so that every evaluation handles each
+    type on one contiguous block (no per-call masks or scatters) with the pairwise form of
+    that type's distance. The values are those of :func:`geom_signed_distance` for the
+    same point and geom (the same arithmetic, term by term).
+
+    Args:
+        model: the MuJoCo model.
+        geom_ids: (P,) primitive geom index of every pair (validated by the caller).
+        points: (P, 3) world points, metres (fixed while the geoms move).
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_ids: np.ndarray, points: np.ndarray):
+        geom_ids = np.asarray(geom_ids, dtype=int).reshape(-1)
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        types = np.take(model.geom_type, geom_ids)
+        present = np.flatnonzero(np.bincount(types, minlength=_MAX_TYPE + 1))
+        self.size = len(geom_ids)
+        self._unsort = None
+        if len(present) > 1:
+            # Rows grouped by type, in the caller's order inside each group; ``_unsort``
+            # puts the results back in the caller's order.
+            groups = [np.flatnonzero(types == t) for t in present]
+            order = np.concatenate(groups)
+            self._unsort = np.empty_like(order)
+            self._unsort[order] = np.arange(len(order))
+            geom_ids, points = geom_ids[order], points[order]
+            bounds = np.cumsum([0] + [len(g) for g in groups])
+        else:
+            bounds = np.array([0, self.size])
+        self._geoms = geom_ids
+        self._points = points
+        sizes = np.take(model.geom_size, geom_ids, axis=0)
+        self._blocks = [(_PAIR_SDF[int(t)], slice(int(lo), int(hi)), sizes[lo:hi])
+                        for t, lo, hi in zip(present, bounds[:-1], bounds[1:])]
+
+    def evaluate(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """(dist (P,), grad (P, 3)) at the geom poses in ``data`` (kinematics up to date)."""
+        if self.size == 0:
+            return np.zeros(0), np.zeros((0, 3))
+        # np.take: a row gather several times faster than fancy indexing here.
+        rot = np.take(data.geom_xmat, self._geoms, axis=0).reshape(-1, 3, 3)
+        local = np.einsum("pji,pj->pi", rot, self._points - np.take(data.geom_xpos, self._geoms, axis=0))
+        if len(self._blocks) == 1:
+            function, _, sizes = self._blocks[0]
+            dist, grad_local = function(local, sizes)
+        else:
+            dist = np.empty(self.size)
+            grad_local = np.empty_like(local)
+            for function, block, sizes in self._blocks:
+                dist[block], grad_local[block] = function(local[block], sizes)
+        grad = np.einsum("pij,pj->pi", rot, grad_local)
+        if self._unsort is not None:
+            dist, grad = np.take(dist, self._unsort), np.take(grad, self._unsort, axis=0)
+        return dist, grad
 
 
 def geom_bounding_radius(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
@@ -350,3 +394,65 @@ def _ellipsoid(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 _LOCAL_SDF = {SPHERE: _sphere, CAPSULE: _capsule, BOX: _box, CYLINDER: _cylinder, ELLIPSOID: _ellipsoid}
+
+
+# Pairwise forms of the local distances: local (P, 3) against one geom per row, sizes (P, 3).
+# Each repeats its dense twin's arithmetic on (P,) columns, so the values are the same.
+
+
+def _norm3(v: np.ndarray) -> np.ndarray:
+    """|v| of (P, 3) rows, summed in the same order as np.linalg.norm(axis=-1)."""
+    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+
+
+def _unit_pairs(v: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    norm = _norm3(v)
+    safe = norm > _TINY
+    out = v / np.where(safe, norm, 1.0)[:, None]
+    if not safe.all():
+        out[~safe] = fallback
+    return out, norm
+
+
+def _sphere_pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    grad, norm = _unit_pairs(local, np.array([0.0, 0.0, 1.0]))
+    return norm - size[:, 0], grad
+
+
+def _capsule_pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    offset = local.copy()
+    offset[:, 2] = local[:, 2] - np.clip(local[:, 2], -size[:, 1], size[:, 1])
+    grad, norm = _unit_pairs(offset, np.array([1.0, 0.0, 0.0]))
+    return norm - size[:, 0], grad
+
+
+def _box_pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    excess = np.abs(local) - size[:, :3]
+    sign = np.where(local >= 0, 1.0, -1.0)
+    outside = np.maximum(excess, 0.0)
+    out_norm = _norm3(outside)
+    is_outside = out_norm > 0.0
+    rows = np.arange(len(local))
+    inside_axis = np.argmax(excess, axis=1)
+    dist = np.where(is_outside, out_norm, excess[rows, inside_axis])
+    grad = sign * outside / np.where(is_outside, out_norm, 1.0)[:, None]
+    inner = np.flatnonzero(~is_outside)
+    if inner.size:
+        # Inside: the unit normal of the nearest face (the axis of largest excess).
+        axis = inside_axis[inner]
+        grad[inner] = 0.0
+        grad[inner, axis] = sign[inner, axis]
+    return dist, grad
+
+
+def _dense_as_pairs(function):
+    """A dense local SDF applied to pairs: one row of P geom columns."""
+    def pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dist, grad = function(local[None], size)
+        return dist[0], grad[0]
+    return pairs
+
+
+_MAX_TYPE = max(PRIMITIVE_TYPES)
+_PAIR_SDF = {SPHERE: _sphere_pairs, CAPSULE: _capsule_pairs, BOX: _box_pairs,
+             CYLINDER: _dense_as_pairs(_cylinder), ELLIPSOID: _dense_as_pairs(_ellipsoid)}

@@ -39,6 +39,7 @@ from pipeline.geometry import (
     CYLINDER,
     ELLIPSOID,
     SPHERE,
+    GeomPairs,
     check_primitive_geoms,
     geom_bounding_radius,
     geom_segment_bounds,
@@ -46,6 +47,11 @@ from pipeline.geometry import (
     segment_distances,
 )
 from pipeline.params.optimize import OptimizeParams
+
+
+# np.clip's Python wrapper costs several times the arithmetic on the few hundred values the
+# tasks clip per call; the ufunc underneath is the same operation.
+_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
 
 
 class SignedDistanceField(Protocol):
@@ -278,6 +284,18 @@ def _fibonacci_sphere(count: int) -> np.ndarray:
 # Shared kinematics
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (N, 3) arrays: np.cross's arithmetic without its
+    per-call overhead (axis handling costs more than the products for a few hundred rows)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
+
+
 class Kinematics:
     """Body Jacobians of the current configuration, computed once for all tasks.
 
@@ -317,10 +335,11 @@ class Kinematics:
         Returns:
             (N, nv) rows.
         """
-        rows = self._row_of_body[np.asarray(bodies, dtype=int)]
-        lever = points - data.xpos[bodies]
-        return (np.einsum("ni,nij->nj", directions, self._jac_pos[rows])
-                + np.einsum("ni,nij->nj", np.cross(lever, directions), self._jac_rot[rows]))
+        bodies = np.asarray(bodies, dtype=int)
+        rows = np.take(self._row_of_body, bodies)
+        lever = points - np.take(data.xpos, bodies, axis=0)
+        return (np.einsum("ni,nij->nj", directions, np.take(self._jac_pos, rows, axis=0))
+                + np.einsum("ni,nij->nj", cross3(lever, directions), np.take(self._jac_rot, rows, axis=0)))
 
 
 # --------------------------------------------------------------------------------------
@@ -573,7 +592,7 @@ class ContactTask(_ResidualTask):
             dist, grad = self._refresh_candidates(data)
             point, column = self._pair_point, self._pair_column
         elif point.size:
-            dist, grad = pair_signed_distance(hand.model, data, hand.geom_ids[column], self.contact.points[point])
+            dist, grad = self._pairs.evaluate(data)
         if point.size == 0:
             return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0, dtype=int), np.zeros((0, 3))
         # Pairs are listed point-major (np.nonzero order): a segmented min, then the first
@@ -590,7 +609,7 @@ class ContactTask(_ResidualTask):
         shift = np.linalg.norm(data.geom_xpos[hand.geom_ids] - self._reference_pos, axis=1)
         rot = data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3)
         cos = (np.einsum("gij,gij->g", rot, self._reference_mat) - 1.0) / 2.0
-        turn = np.arccos(np.clip(cos, -1.0, 1.0))
+        turn = np.arccos(_clip(cos, -1.0, 1.0))
         # No surface point of a geom moves more than its centre's shift plus radius x angle.
         return bool(np.any(shift + hand.bound_radius * turn > self.margin))
 
@@ -605,10 +624,13 @@ class ContactTask(_ResidualTask):
         # Second pass on the survivors with exact distances: keep a pair only if it is
         # within the slack of that point's nearest part and of the reach.
         dist, grad = pair_signed_distance(hand.model, data, hand.geom_ids[column], self.contact.points[point])
-        best = np.full(len(self.contact.points), np.inf)
-        np.minimum.at(best, point, dist)
-        keep = (dist <= np.minimum(best[point], self.reach[point]) + slack)
+        # np.nonzero lists the pairs point-major: each point's best is a segmented min.
+        starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]]) if point.size else np.zeros(0, int)
+        best = np.repeat(np.minimum.reduceat(dist, starts), np.diff(np.r_[starts, point.size])) \
+            if point.size else dist
+        keep = (dist <= np.minimum(best, self.reach[point]) + slack)
         self._pair_point, self._pair_column = point[keep], column[keep]
+        self._pairs = GeomPairs(hand.model, hand.geom_ids[self._pair_column], self.contact.points[self._pair_point])
         new_point = np.r_[True, self._pair_point[1:] != self._pair_point[:-1]] if keep.any() else np.zeros(0, bool)
         self._segment_start = np.flatnonzero(new_point)
         self._segment_id = np.cumsum(new_point) - 1
@@ -616,62 +638,77 @@ class ContactTask(_ResidualTask):
         self._reference_mat = data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy()
         return dist[keep], grad[keep]
 
-    def _nearest_cached(self, configuration) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`nearest` at this configuration, computed once whatever the gates."""
+    def _geometry(self, configuration) -> dict[str, Any]:
+        """What the contact term needs at this configuration apart from frozen gates: the
+        nearest parts, the true gates, the attractive rows and the true L_grasp. Computed
+        once per configuration; the LM loop evaluates every point under two sets of gates
+        (those of the previous point, then its own after refreezing)."""
         key = configuration.data.qpos.tobytes()
-        if self._nearest_key != key:
-            self._nearest_value = self.nearest(configuration.data)
-            self._nearest_key = key
-        return self._nearest_value
-
-    def _evaluate(self, configuration):
+        if self._nearest_key == key:
+            return self._nearest_value
         params = self.params
-        index, dist, column, grad = self._nearest_cached(configuration)
-        gate = self._gates(index, dist, grad) if self._frozen is None else self._frozen[index]
-        attractive = self.contact.attractive[index]
+        index, dist, column, grad = self.nearest(configuration.data)
+        attractive = np.take(self.contact.attractive, index)
+        true_gate = self._gates(index, dist, grad, attractive)
         d_a, d_r = self.hand.attract_distance_m, params.repulse_distance_m
         tol = params.attract_tolerance_m
         reached = attractive & (dist < d_a)
         # A point touched within the tolerance band [0, tol] is satisfied (no row).
         satisfied = reached & (dist >= 0.0) & (dist <= tol)
         pulling = np.flatnonzero(reached & ~satisfied)
-        pushing = np.flatnonzero(~attractive & (gate > 0.0))
-        sel = np.concatenate([pulling, pushing])
-        scale = np.concatenate([np.full(pulling.size, self.sqrt_w_a), self.sqrt_w_r * gate[pushing]])
         # Attractive residual: SDF - tol above the band, SDF below zero (inside the part).
-        attract = dist[pulling] - np.clip(dist[pulling], 0.0, tol)
-        value = np.concatenate([attract, d_r - dist[pushing]])
+        pulled = np.take(dist, pulling)
+        attract = pulled - _clip(pulled, 0.0, tol)
         # Attractive points farther than d_a (or out of every part's reach) add
         # w_a (d_a - tol)^2, the residual's value at d_a, so L does not jump there.
-        parked = self.n_attractive - int(reached.sum())
+        parked = self.n_attractive - int(np.count_nonzero(reached))
         d_park = d_a - tol
-        true_gate = self._gates(index, dist, grad) if self._frozen is not None else gate
-        true_push = ~attractive & (true_gate > 0.0)
-        error = scale * value
+        repulsive = ~attractive
+        true_push = repulsive & (true_gate > 0.0)
         true_value = float(self.sqrt_w_a**2 * (np.sum(attract ** 2) + parked * d_park**2)
                            + self.sqrt_w_r**2 * np.sum((true_gate[true_push] * (d_r - dist[true_push])) ** 2))
-        return {"error": error, "constant": float(self.sqrt_w_a**2 * parked * d_park**2),
-                "true_value": true_value, "index": index, "dist": dist, "column": column,
-                "grad": grad, "selected": sel, "n_attractive": pulling.size,
+        self._nearest_value = {
+            "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": repulsive,
+            "true_gate": true_gate, "pulling": pulling, "attract": attract,
+            "constant": float(self.sqrt_w_a**2 * parked * d_park**2), "true_value": true_value}
+        self._nearest_key = key
+        return self._nearest_value
+
+    def _evaluate(self, configuration):
+        geometry = self._geometry(configuration)
+        index, dist, pulling = geometry["index"], geometry["dist"], geometry["pulling"]
+        gate = geometry["true_gate"] if self._frozen is None else np.take(self._frozen, index)
+        pushing = np.flatnonzero(geometry["repulsive"] & (gate > 0.0))
+        sel = np.concatenate([pulling, pushing])
+        scale = np.concatenate([np.full(pulling.size, self.sqrt_w_a), self.sqrt_w_r * gate[pushing]])
+        value = np.concatenate([geometry["attract"], self.params.repulse_distance_m - dist[pushing]])
+        error = scale * value
+        return {"error": error, "constant": geometry["constant"],
+                "true_value": geometry["true_value"], "index": index, "dist": dist,
+                "column": geometry["column"], "grad": geometry["grad"], "selected": sel,
+                "n_attractive": pulling.size,
                 # attractive: d(sqrt(w) SDF)/dq = -sqrt(w) g.J; repulsive: +sqrt(w) s g.J
                 "sign": np.concatenate([-scale[:pulling.size], scale[pulling.size:]])}
 
-    def _gates(self, index, dist, grad):
+    def _gates(self, index, dist, grad, attractive=None):
         """Repulsive gate s (P,) in [0, 1] of the points ``index`` (0 for attractive ones)."""
         params = self.params
-        cos = np.abs(np.einsum("pi,pi->p", grad, self.contact.normals[index]))
-        off_line = np.abs(dist) * np.sqrt(np.clip(1.0 - cos * cos, 0.0, 1.0))
+        if attractive is None:
+            attractive = np.take(self.contact.attractive, index)
+        normals = np.take(self.contact.normals, index, axis=0)
+        cos = np.abs(np.einsum("pi,pi->p", grad, normals))
+        off_line = np.abs(dist) * np.sqrt(_clip(1.0 - cos * cos, 0.0, 1.0))
         radius = params.repulse_line_radius_m
-        s_cos = np.clip((cos - params.tau_n) / params.gate_band_cos, 0.0, 1.0)
-        s_line = np.clip((radius - off_line) / (0.25 * radius), 0.0, 1.0)
+        s_cos = _clip((cos - params.tau_n) / params.gate_band_cos, 0.0, 1.0)
+        s_line = _clip((radius - off_line) / (0.25 * radius), 0.0, 1.0)
         inside = dist < params.repulse_distance_m
-        return np.where(~self.contact.attractive[index] & inside, s_cos * s_line, 0.0)
+        return np.where(~attractive & inside, s_cos * s_line, 0.0)
 
     def freeze(self, configuration):
         self.unfreeze()
-        state = self.state(configuration)
+        geometry = self._geometry(configuration)
         frozen = np.zeros(len(self.contact.points))
-        frozen[state["index"]] = self._gates(state["index"], state["dist"], state["grad"])
+        frozen[geometry["index"]] = geometry["true_gate"]
         self._frozen = frozen
         self._new_gates()
 
@@ -733,7 +770,7 @@ class ThumbContactTask(_ResidualTask):
             self._query_key = key
         dist, grad = self._query_value
         # Within the attraction tolerance band [0, tol] above the surface the thumb touches.
-        residual = dist - np.clip(dist, 0.0, self.tolerance)
+        residual = dist - _clip(dist, 0.0, self.tolerance)
         true_active = np.abs(dist) < self.hand.attract_distance_m
         active = true_active if self._frozen is None else np.array([self._frozen])
         return {"error": self.sqrt_w * residual[active], "point": point[active], "grad": grad[active],
