@@ -369,8 +369,12 @@ class GridQuery:
             dist[exact] = self.sdf.query(points[exact])[0]
         return dist
 
-    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N,) signed distances and (N, 3) outward unit gradients of (N, 3) points."""
+    def query(self, points: np.ndarray, exact_band: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) signed distances and (N, 3) outward unit gradients of (N, 3) points.
+
+        ``exact_band=False``: the grid alone near the surface too (see :meth:`distance`);
+        gradient-free nodes still ask ObjectSDF.
+        """
         u = (points - self.origin) / self.spacing
         clamped = np.clip(u, 0.0, self.upper_index)
         off = np.any(clamped != u, axis=1)
@@ -385,7 +389,7 @@ class GridQuery:
             offset = points[off] - (anchor - dist[off, None] * grad[off])
             length = np.linalg.norm(offset, axis=1)
             dist[off], grad[off] = length, offset / np.maximum(length, 1e-12)[:, None]
-        exact = ~off & ((np.abs(dist) < self.band) | (norm < 1e-9))
+        exact = ~off & (((np.abs(dist) < self.band) & exact_band) | (norm < 1e-9))
         if exact.any():
             dist[exact], grad[exact] = self.sdf.query(points[exact])
         return dist, grad
@@ -469,6 +473,15 @@ class GraspSampler:
                 own |= coupling[column] != 0
             drives[i] = own | (drives[self.kin.parent[i]] if i > 0 else False)
         self.body_drives = drives
+        # Closing DOFs that turn the joint nearest to each body (its own, else its nearest
+        # ancestor's): the ones to open a little when that body ends up too deep in the object.
+        own = np.zeros_like(drives)
+        for i in range(len(self.kin.body_ids)):
+            for column, *_ in self.kin.joints[i]:
+                own[i] |= coupling[column] != 0
+            if not own[i].any() and i > 0:
+                own[i] = own[self.kin.parent[i]]
+        self.body_backoff_dofs = own & (np.asarray(hand.closing_dofs) != 0)
 
         geoms = np.asarray(hand.collision_geom_ids, dtype=int)
         self.coarse = HandPoints.from_geoms(model, self.kin, geoms, params.coarse_point_spacing_m)
@@ -490,6 +503,7 @@ class GraspSampler:
         self.geom_ids = check_primitive_geoms(model, geoms)
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
         self.geom_half_extent = _geom_half_extents(model, self.geom_ids)
+        self.geom_body = self.kin.body_index[model.geom_bodyid[self.geom_ids]]
         # Body pairs that already overlap in the hand's own open pose are a property of the
         # model (a thumb link seated in the palm), not of a grasp: they are not self-collisions.
         self.structural_pairs: set[tuple[int, int]] = set()
@@ -550,25 +564,30 @@ class GraspSampler:
 
     # -- energy --------------------------------------------------------------------------------
 
-    def _query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _query(self, points: np.ndarray, exact_band: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances (N,) and outward unit gradients (N, 3) of the object."""
         if self.grid is not None:
-            return self.grid.query(points)
+            return self.grid.query(points, exact_band)
         return self.obj.sdf.signed_distance(points), self.obj.sdf.gradient(points)
 
-    def contact_energy(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+    def contact_energy(self, xpos: np.ndarray, xmat: np.ndarray, exact_band: bool = True) -> np.ndarray:
         """GraspIt!'s contact energy of B hand configurations (contactEnergy.cpp).
 
         Per virtual contact: distance to the object (in GraspIt!'s millimetres) plus
         ``normal_weight * (1 - cos)`` of the angle between the contact's outward normal and the
         direction to the closest object point; averaged over the contacts.
 
+        Args:
+            xpos, xmat: (B, nb, 3) and (B, nb, 3, 3) body poses from ``HandKinematics.forward``.
+            exact_band: ObjectSDF's exact answers near the surface (False: the grid alone, for
+                the annealing's many evaluations).
+
         Returns:
             (B,) energies.
         """
         pos = self.kin.frames(xpos, xmat, self.contact_body, self.contact_pos)
         normals = np.einsum("bpij,pj->bpi", xmat[:, self.contact_body], self.contact_normal)
-        dist, grad = self._query(pos.reshape(-1, 3))
+        dist, grad = self._query(pos.reshape(-1, 3), exact_band)
         dist, grad = dist.reshape(pos.shape[:2]), grad.reshape(pos.shape)
         towards_object = -np.where(dist < 0, -1.0, 1.0)[..., None] * grad
         misalignment = 1.0 - np.einsum("bpi,bpi->bp", normals, towards_object)
@@ -683,7 +702,9 @@ class GraspSampler:
         batch, keep = len(centre), p.keep_per_seed
         current = np.tile(np.concatenate([[0.0, 0.0, 0.0], self.amp_open]), (batch, 1))
         xpos, xmat = self.configure(centre, frame, current)
-        energy, legal = self.contact_energy(xpos, xmat), self.legal(xpos, xmat)
+        # The chains rank states by the grid's energy (within 0.5 mm of the exact distances, 99 %
+        # of the time); the energies of D are measured again with ObjectSDF's exact band.
+        energy, legal = self.contact_energy(xpos, xmat, exact_band=False), self.legal(xpos, xmat)
         energy = np.where(legal, energy, np.inf)  # an illegal start is left at the first legal move
         best_values = np.repeat(current[:, None], keep, axis=1)
         best_energy = np.full((batch, keep), np.inf)
@@ -693,7 +714,7 @@ class GraspSampler:
             t_accept = self._cooling(step, p.accept_cooling, p.accept_dims)
             proposal = self._neighbour(current, t_move, rng)
             xpos, xmat = self.configure(centre, frame, proposal)
-            new_energy = self.contact_energy(xpos, xmat)
+            new_energy = self.contact_energy(xpos, xmat, exact_band=False)
             with np.errstate(over="ignore", invalid="ignore"):
                 prob = np.where(new_energy < energy, 1.0,
                                 np.exp(p.energy_scale * (energy - new_energy) / t_accept))
@@ -791,16 +812,16 @@ class GraspSampler:
                 pairs.append((b1, b2))
         return pairs
 
-    def hand_checks(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Self-collision (MuJoCo's collision detection) and object-into-hand depth per grasp.
+    def hand_checks(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Self-collision (MuJoCo's collision detection) and object-into-hand depth per body.
 
         Args:
             qpos: (M, nq) hand configurations.
 
         Returns:
             hit (M,): True where bodies of the hand overlap deeper than ``self_collision_depth_m``;
-            involved (M, K): the DOFs driving those bodies; depth (M,): the deepest object surface
-            sample inside a hand geom, metres.
+            involved (M, K): the DOFs driving those bodies; depth (M, nb): the deepest object
+            surface sample inside each body's geoms (order ``HandKinematics.body_ids``), metres.
         """
         from pipeline.geometry import pair_signed_distance
 
@@ -830,7 +851,7 @@ class GraspSampler:
         # Object points against the geoms of every grasp at once: (grasp, geom) pairs whose
         # bounding sphere holds object points; the pair distances see the grasps' geom poses
         # through one stacked view (geom k of grasp i at row i * G + k).
-        depth = np.zeros(len(qpos))
+        depth = np.zeros((len(qpos), len(self.kin.body_ids)))
         count = len(self.geom_ids)
         reach = np.broadcast_to(self.geom_radius + 1e-6, (len(qpos), count)).reshape(-1)
         hits = self.object_tree.query_ball_point(geom_pos.reshape(-1, 3), reach)
@@ -850,8 +871,8 @@ class GraspSampler:
                                           np.tile(model.geom_size[self.geom_ids], (len(qpos), 1)))
             stacked_data = _StackedPoses(geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 9))
             dist, _ = pair_signed_distance(stacked_model, stacked_data, rows, points)
-            deepest = np.full(len(qpos), np.inf)
-            np.minimum.at(deepest, rows // count, dist)
+            deepest = np.full(depth.shape, np.inf)
+            np.minimum.at(deepest, (rows // count, self.geom_body[rows % count]), dist)
             depth = np.where(deepest < 0.0, -deepest, 0.0)
         return hit, involved, depth
 
@@ -985,10 +1006,33 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
         self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
             hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
 
+    xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, hand.joints_from_dofs(dofs))
+    clearance = sampler.body_clearance(xpos, xmat, sampler.dense)  # (M, bodies)
+
+    # Auto-close measures coarser points than the final check, so a link can end up a little
+    # deeper than allowed; its nearest closing DOFs open by a small step, a few times, and the
+    # final check runs again on those grasps (the bound itself is unchanged).
+    limit = params.max_penetration_m - params.check_margin_m
+    direction = np.sign(sampler.closing_dofs)
+    drivable = sampler.body_backoff_dofs.any(axis=1)
+    for _ in range(params.penetration_backoffs):
+        deep = (clearance < -limit) | (object_depth > limit)  # (M, bodies)
+        fixable = deep.any(axis=1) & ~(deep & ~drivable).any(axis=1) & ~self_hit
+        rows = np.flatnonzero(fixable)
+        if rows.size == 0:
+            break
+        opening = (deep[rows].astype(int) @ sampler.body_backoff_dofs) > 0  # (R, K)
+        dofs[rows] = np.clip(dofs[rows] - params.penetration_backoff_rad * direction * opening,
+                             sampler.dof_lower, sampler.dof_upper)
+        self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
+            hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
+        xpos_r, xmat_r = sampler.kin.forward(palm_pos[rows], palm_mat[rows], hand.joints_from_dofs(dofs[rows]))
+        clearance[rows] = sampler.body_clearance(xpos_r, xmat_r, sampler.dense)
+
     joints = hand.joints_from_dofs(dofs)
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
-    clearance = sampler.body_clearance(xpos, xmat, sampler.dense)  # (M, bodies)
     hand_depth = np.maximum(0.0, -clearance.min(axis=1))
+    object_depth = object_depth.max(axis=1, initial=0.0)
     touching = np.sum(clearance <= params.contact_part_distance_m, axis=1) >= params.min_contact_parts
     penetration = np.maximum(hand_depth, object_depth)
     energy = sampler.contact_energy(xpos, xmat)
@@ -996,7 +1040,7 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
     lower, upper = np.asarray(hand.joint_lower), np.asarray(hand.joint_upper)
     within_limits = np.all((joints >= lower - 1e-9) & (joints <= upper + 1e-9), axis=1)
     # The check samples the surfaces, so it can only underestimate the depth: keep a margin.
-    shallow = penetration <= params.max_penetration_m - params.check_margin_m
+    shallow = penetration <= limit
     ok = within_limits & shallow & ~self_hit & touching
     src = chain[ok]
     counts = {"seeds": int(len(centre)), "candidates": int(len(chain)), "grasps": int(ok.sum()),

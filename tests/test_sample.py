@@ -368,3 +368,14 @@ def test_patched_points_give_the_same_clearance(prepared, hand_name):
     whole = sampler.body_clearance(xpos, xmat, per_geom)
     assert np.any(whole < 0.005)  # some configurations touch or enter the object
     np.testing.assert_allclose(patched, whole, rtol=0, atol=1e-12)
+
+
+def test_penetration_back_off_keeps_more_grasps_within_the_bound(prepared, tmp_path):
+    """Opening the fingers that end too deep rescues grasps; the rescued D still meets the bounds."""
+    hand = load_hand("human20")
+    one_round = dataclasses.replace(SampleParams(), n_approach_points=12, min_grasps=1, max_rounds=1)
+    without = sample_grasps(prepared, hand, tmp_path / "without",
+                            dataclasses.replace(one_round, penetration_backoffs=0), seed=2)
+    with_back_off = sample_grasps(prepared, hand, tmp_path / "with", one_round, seed=2)
+    assert len(with_back_off) > len(without)
+    check_grasp_set(prepared, hand, with_back_off, len(without) + 1, audit=40)

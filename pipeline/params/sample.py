@@ -112,9 +112,16 @@ class SampleParams:
     min_contact_parts: int = 3
     """Grasps with fewer hand links within ``contact_part_distance_m`` of the object after
     auto-close are not grasps (a finger or two touching) and are rejected."""
-    contact_part_distance_m: float = 0.004
-    """A link this close to the object counts as touching it (issue: parts within 5 mm; 1 mm
-    below that for the sampling error of the check)."""
+    contact_part_distance_m: float = 0.005
+    """A link this close to the object counts as touching it (issue: parts within 5 mm). The
+    final check measures hand points every ``dense_point_spacing_m``, which can only
+    overestimate a link's distance."""
+    penetration_backoffs: int = 4
+    """A grasp whose finger link ends deeper in the object than the final check allows opens
+    the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this many
+    times (auto-close measures coarser points than the final check); still too deep: rejected."""
+    penetration_backoff_rad: float = 0.03
+    """Opening step of one penetration back-off, radians (metres for slides)."""
     self_collision_retries: int = 4
     """A grasp whose links collide with each other moves the DOFs driving them half way towards
     the open hand, at most this many times; still colliding: rejected."""
