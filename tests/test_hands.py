@@ -521,6 +521,12 @@ def test_nested_card_errors_name_what_exists(nested_card):
         load_hand(_nested_card(folder, wrist={"wrist_flex": '"up"'}))
 
 
+def test_wrist_values_for_a_palm_without_wrist_joints_are_refused(tmp_path):
+    text = bundled_hands()["allegro"].read_text() + "\n[wrist]\nffj0 = 0.1\n"
+    with pytest.raises(UnknownNameError, match=r"wrist joint 'ffj0'.*available: \(none\)"):
+        load_hand(_write_card(tmp_path, text))
+
+
 def test_dof_driven_by_a_motor_instead_of_a_servo_is_refused(tmp_path):
     card, mjcf = tmp_path / "card.toml", tmp_path / "hand.xml"
     card.write_text(bundled_hands()["allegro"].read_text())
@@ -605,3 +611,23 @@ def test_menagerie_hand_runs_the_whole_pipeline(tmp_path, capsys):
     assert optimized.joints.shape[1] == 16 and len(optimized) > 0
     summary = (stage_dir / "use" / "shake" / "summary.csv").read_text().strip().splitlines()
     assert len(summary) == 1 + 2  # header + one row per top-2 grasp, tested in physics
+
+
+@has_menagerie
+def test_nested_hand_samples_the_grasps_of_the_original(nested_card, tmp_path, capsys):
+    """`contactgrasp sample` on the re-rooted hand gives the original Menagerie hand's grasps."""
+    from pipeline.cli import main
+    from pipeline.grasps import GraspSet
+
+    runs = tmp_path / "runs"
+    small = Path(__file__).parent / "fixtures" / "small_run.toml"
+    sampled = {}
+    for card in (nested_card, FIXTURE_CARD):
+        code = main(["sample", "cell_phone", "--hand", str(card), "--runs-dir", str(runs), "--params", str(small)])
+        assert code == 0, capsys.readouterr().err
+        name = read_card(card).name
+        sampled[name] = GraspSet.load(runs / "cell_phone" / name / "sample" / "grasps.npz")
+    nested, original = sampled[NESTED], sampled["menagerie_allegro"]
+    assert len(nested) == len(original) > 0 and nested.joints.shape[1] == 16
+    np.testing.assert_allclose(nested.joints, original.joints, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(nested.palm_pos, original.palm_pos, rtol=0, atol=1e-6)
