@@ -453,7 +453,8 @@ def test_nested_palm_loses_the_forearm_the_wrist_and_what_refers_to_them(nested_
     assert "forearm_marker" not in names[mujoco.mjtObj.mjOBJ_SITE]
     assert model.ngeom == original.ngeom
     # Menagerie's own 16 servos and 5 excludes stay; everything on the wrist went.
-    assert model.nu == original.nu == 16 and not {"wrist_flex_servo", "tendon_motor"} & names[mujoco.mjtObj.mjOBJ_ACTUATOR]
+    assert model.nu == original.nu == 16
+    assert not {"wrist_flex_servo", "wrist_dev_servo", "tendon_motor"} & names[mujoco.mjtObj.mjOBJ_ACTUATOR]
     assert (model.ntendon, model.nsensor, model.neq) == (0, 0, 0)
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home") == -1
     assert model.nexclude == original.nexclude
