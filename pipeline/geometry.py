@@ -31,6 +31,10 @@ BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
 PRIMITIVE_TYPES = {SPHERE: "sphere", CAPSULE: "capsule", ELLIPSOID: "ellipsoid",
                    CYLINDER: "cylinder", BOX: "box"}
 
+# np.clip's Python wrapper costs several times the arithmetic for the arrays clipped per
+# optimizer iteration; the ufunc underneath is the same operation.
+clip_values = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
+
 # Below this length (metres) a direction is undefined (a point on a sphere's centre, a
 # capsule's axis...); any unit vector is then a valid subgradient, local +z is used.
 _TINY = 1e-12
@@ -153,7 +157,7 @@ class GeomPairs:
             order = np.concatenate(groups)
             self._unsort = np.empty_like(order)
             self._unsort[order] = np.arange(len(order))
-            geom_ids, points = geom_ids[order], points[order]
+            geom_ids, points = np.take(geom_ids, order), np.take(points, order, axis=0)
             bounds = np.cumsum([0] + [len(g) for g in groups])
         else:
             bounds = np.array([0, self.size])
@@ -238,11 +242,20 @@ def segment_distances(data: mujoco.MjData, geom_ids: np.ndarray, axis: np.ndarra
     rot = data.geom_xmat[geom_ids].reshape(-1, 3, 3)
     direction = rot[np.arange(len(geom_ids)), :, axis]  # (G, 3) world axis of each segment
     centres = data.geom_xpos[geom_ids]
-    along = points @ direction.T - np.einsum("gi,gi->g", centres, direction)[None]
-    squared = (np.einsum("ni,ni->n", points, points)[:, None] - 2.0 * points @ centres.T
-               + np.einsum("gi,gi->g", centres, centres)[None])
-    t = np.clip(along, -half_length[None], half_length[None])
-    return np.sqrt(np.maximum(squared - 2.0 * t * along + t * t, 0.0))
+    along = points @ direction.T
+    along -= np.einsum("gi,gi->g", centres, direction)[None]
+    # |p - c|^2 - 2 t along + t^2, in place: this dense (N, G) pass runs at every refresh.
+    squared = points @ centres.T
+    squared *= -2.0
+    squared += np.einsum("ni,ni->n", points, points)[:, None]
+    squared += np.einsum("gi,gi->g", centres, centres)[None]
+    t = clip_values(along, -half_length[None], half_length[None])
+    along *= t
+    along *= 2.0
+    squared -= along
+    t *= t
+    squared += t
+    return np.sqrt(np.maximum(squared, 0.0, out=squared), out=squared)
 
 
 def nearest_part(
@@ -421,7 +434,7 @@ def _sphere_pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.n
 
 def _capsule_pairs(local: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     offset = local.copy()
-    offset[:, 2] = local[:, 2] - np.clip(local[:, 2], -size[:, 1], size[:, 1])
+    offset[:, 2] = local[:, 2] - clip_values(local[:, 2], -size[:, 1], size[:, 1])
     grad, norm = _unit_pairs(offset, np.array([1.0, 0.0, 0.0]))
     return norm - size[:, 0], grad
 

@@ -318,7 +318,8 @@ class ObjectSDF:
                   * pairs[:, 2, None, None, :]).reshape(-1, 8)
         return (weight[:, None, :] @ np.take(self._interp_table(), index, axis=0))[:, 0]
 
-    def query(self, points: np.ndarray, exact_band: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def query(self, points: np.ndarray, exact_band: bool = True,
+              all_in_grid: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance (N,) and outward unit gradient (N,3) for points (N,3).
 
         Args:
@@ -327,11 +328,12 @@ class ObjectSDF:
                 (thin walls keep their sign). False answers every in-grid point from the
                 trilinear grid alone (p99 error < 0.5 mm near the surface, bench_prepare.md):
                 for inner loops whose final answer is checked exactly.
+            all_in_grid: the caller has checked :meth:`in_grid` for every point (skips it).
         """
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         dist = np.full(len(points), np.inf)
         grad = np.empty((len(points), 3))
-        inside = self.in_grid(points)
+        inside = np.ones(len(points), dtype=bool) if all_in_grid else self.in_grid(points)
         if inside.any():
             vals = self._interpolate(points[inside])
             dist[inside] = vals[:, 0]

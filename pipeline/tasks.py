@@ -40,6 +40,7 @@ from pipeline.geometry import (
     ELLIPSOID,
     SPHERE,
     GeomPairs,
+    clip_values,
     check_primitive_geoms,
     geom_bounding_radius,
     geom_segment_bounds,
@@ -49,9 +50,6 @@ from pipeline.geometry import (
 from pipeline.params.optimize import OptimizeParams
 
 
-# np.clip's Python wrapper costs several times the arithmetic on the few hundred values the
-# tasks clip per call; the ufunc underneath is the same operation.
-_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
 
 
 class SignedDistanceField(Protocol):
@@ -312,6 +310,8 @@ class Kinematics:
         self._jac_pos = np.zeros((len(self.bodies), 3, model.nv))
         self._jac_rot = np.zeros((len(self.bodies), 3, model.nv))
         self._key: bytes | None = None
+        self.shared: dict[str, Any] = {}
+        """Helpers the tasks of one problem share (e.g. one object SDF query per configuration)."""
 
     def update(self, data: mujoco.MjData) -> None:
         """Recomputes the Jacobians if ``data.qpos`` changed (kinematics must be current)."""
@@ -347,18 +347,21 @@ class Kinematics:
 
 
 def object_query(object_sdf: SignedDistanceField, points: np.ndarray,
-                 exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                 exact: bool = True, in_grid: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(dist (N,), grad (N,3)) from the object SDF, in one call where it offers ``query``.
 
     ``exact=False`` asks an ``ObjectSDF`` for its trilinear grid alone (no exact mesh
     queries near the surface): the optimizer's iterations use it, its final report not.
+    ``in_grid=True`` says every point passed :func:`object_near` (an ``ObjectSDF`` then
+    skips that test).
     """
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros(0), np.zeros((0, 3))
     query = getattr(object_sdf, "query", None)
-    if callable(query) and not exact and hasattr(object_sdf, "exact_band_cells"):
-        dist, grad = query(points, exact_band=False)
+    grid_sdf = hasattr(object_sdf, "exact_band_cells")
+    if callable(query) and grid_sdf:
+        dist, grad = query(points, exact_band=exact, all_in_grid=in_grid)
     elif callable(query):
         dist, grad = query(points)
     else:
@@ -518,6 +521,20 @@ class ContactPoints:
         return cls(points[keep], normals[keep], labels[keep] > 0)
 
 
+@dataclasses.dataclass
+class _CandidatePairs:
+    """Candidate (contact point, hand part) pairs of :meth:`ContactTask.nearest`, valid
+    while no part has moved by more than the margin from the reference poses."""
+
+    point: np.ndarray
+    column: np.ndarray
+    reference_pos: np.ndarray
+    reference_mat: np.ndarray
+    pairs: GeomPairs | None = None
+    segment_start: np.ndarray | None = None
+    segment_id: np.ndarray | None = None
+
+
 class ContactTask(_ResidualTask):
     """The paper's contact term L_grasp: one weighted residual per active contact point.
 
@@ -560,9 +577,7 @@ class ContactTask(_ResidualTask):
         self.reach = np.where(contact.attractive, hand.attract_distance_m, params.repulse_distance_m)
         self.margin = params.candidate_margin_m
         self._seg_axis, self._seg_half, self._seg_radius = geom_segment_bounds(hand.model, hand.geom_ids)
-        self._reference_pos: np.ndarray | None = None
-        self._reference_mat: np.ndarray | None = None
-        self._pair_point = self._pair_column = np.zeros(0, dtype=int)
+        self._candidates: list[_CandidatePairs] = []
         self._frozen: np.ndarray | None = None
         self.n_attractive = int(contact.attractive.sum())
         self._nearest_key: bytes | None = None
@@ -570,73 +585,87 @@ class ContactTask(_ResidualTask):
 
     def nearest(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Nearest hand part of every contact point within its reach of the hand (``d_a``
-        for attractive points, ``d_r`` for repulsive ones).
+        for attractive points, ``d_r`` for repulsive ones): a function of the configuration
+        alone, whatever was evaluated before.
 
         Only candidate (point, part) pairs are evaluated. Candidates come from segment
         bounds (``dist_seg - radius <= SDF <= dist_seg``, see
-        :func:`pipeline.geometry.geom_segment_bounds`), computed for a slack of
-        ``2 * candidate_margin_m`` and reused until some part has moved by more than the
-        margin; within that window a dropped pair can be neither a point's nearest part
-        nor within reach, so the culling changes no result.
+        :func:`pipeline.geometry.geom_segment_bounds`) and exact distances at a reference
+        configuration, and serve every configuration where no part has moved by more than
+        ``candidate_margin_m`` m from it: a pair that can be a point's nearest part within
+        reach there is kept (see :meth:`_refresh_candidates`), so the culling changes no
+        result. The two latest candidate sets are kept: an LM step refused at a trial point
+        goes back to the previous one, and the next trial lies between them.
 
         Returns:
-            index: (P,) contact points that have a part within reach (others are inactive).
+            index: (P,) contact points whose nearest part is within reach (SDF < reach).
             dist: (P,) signed distance to the nearest part, metres.
             column: (P,) index into ``hand.geom_ids`` of that part.
             grad: (P, 3) its outward unit gradient at the point.
         """
-        hand = self.hand
-        point, column = self._pair_point, self._pair_column
-        if self._moved_since_refresh(data):
+        candidates = next((c for c in self._candidates if not self._moved_since(c, data)), None)
+        if candidates is None:
             # The refresh evaluates the kept pairs at this configuration already.
-            dist, grad = self._refresh_candidates(data)
-            point, column = self._pair_point, self._pair_column
-        elif point.size:
-            dist, grad = self._pairs.evaluate(data)
+            candidates, dist, grad = self._refresh_candidates(data)
+            self._candidates = [candidates, *self._candidates[:1]]
+        elif candidates.point.size:
+            dist, grad = candidates.pairs.evaluate(data)
+        point, column = candidates.point, candidates.column
         if point.size == 0:
             return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0, dtype=int), np.zeros((0, 3))
         # Pairs are listed point-major (np.nonzero order): a segmented min, then the first
-        # pair of each point that attains it.
-        least = np.minimum.reduceat(dist, self._segment_start)
-        hits = np.flatnonzero(dist == least[self._segment_id])
-        first = hits[np.r_[True, self._segment_id[hits][1:] != self._segment_id[hits][:-1]]]
+        # pair of each point that attains it, if within that point's reach.
+        least = np.minimum.reduceat(dist, candidates.segment_start)
+        hits = np.flatnonzero(dist == least[candidates.segment_id])
+        first = hits[np.r_[True, candidates.segment_id[hits][1:] != candidates.segment_id[hits][:-1]]]
+        first = first[np.take(dist, first) < np.take(self.reach, np.take(point, first))]
         return point[first], dist[first], column[first], grad[first]
 
-    def _moved_since_refresh(self, data: mujoco.MjData) -> bool:
-        if self._reference_pos is None:
-            return True
+    def _moved_since(self, candidates: "_CandidatePairs", data: mujoco.MjData) -> bool:
+        """True if some part has moved by more than the margin since ``candidates`` were made."""
         hand = self.hand
-        shift = np.linalg.norm(data.geom_xpos[hand.geom_ids] - self._reference_pos, axis=1)
+        shift = np.linalg.norm(data.geom_xpos[hand.geom_ids] - candidates.reference_pos, axis=1)
         rot = data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3)
-        cos = (np.einsum("gij,gij->g", rot, self._reference_mat) - 1.0) / 2.0
-        turn = np.arccos(_clip(cos, -1.0, 1.0))
+        cos = (np.einsum("gij,gij->g", rot, candidates.reference_mat) - 1.0) / 2.0
+        turn = np.arccos(clip_values(cos, -1.0, 1.0))
         # No surface point of a geom moves more than its centre's shift plus radius x angle.
         return bool(np.any(shift + hand.bound_radius * turn > self.margin))
 
-    def _refresh_candidates(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """New candidate pairs; returns their (dist (P,), grad (P, 3)) at this configuration."""
+    def _refresh_candidates(self, data: mujoco.MjData) -> tuple["_CandidatePairs", np.ndarray, np.ndarray]:
+        """New candidate pairs at this configuration, with their (dist (P,), grad (P, 3)).
+
+        With m = ``candidate_margin_m`` and every part moving by at most m, a pair's SDF
+        and a point's nearest SDF B each change by at most m. A pair that is a point's
+        nearest part within reach there (SDF = B < reach) therefore has, here,
+        ``SDF <= min(B + 2 m, reach + m)``: those pairs are kept. The segment bounds
+        first drop pairs whose lower bound exceeds ``min(upper, reach) + 2 m``, which
+        keeps all of them.
+        """
         hand = self.hand
         seg = segment_distances(data, hand.geom_ids, self._seg_axis, self._seg_half, self.contact.points)
-        slack = 2.0 * self.margin
+        margin = self.margin
         lower = seg - self._seg_radius[None]
         upper = np.minimum(seg.min(axis=1), self.reach)
-        point, column = np.nonzero(lower <= upper[:, None] + slack)
-        # Second pass on the survivors with exact distances: keep a pair only if it is
-        # within the slack of that point's nearest part and of the reach.
+        point, column = np.nonzero(lower <= upper[:, None] + 2.0 * margin)
+        # Second pass on the survivors with exact distances.
         dist, grad = pair_signed_distance(hand.model, data, hand.geom_ids[column], self.contact.points[point])
-        # np.nonzero lists the pairs point-major: each point's best is a segmented min.
-        starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]]) if point.size else np.zeros(0, int)
-        best = np.repeat(np.minimum.reduceat(dist, starts), np.diff(np.r_[starts, point.size])) \
-            if point.size else dist
-        keep = (dist <= np.minimum(best, self.reach[point]) + slack)
-        self._pair_point, self._pair_column = point[keep], column[keep]
-        self._pairs = GeomPairs(hand.model, hand.geom_ids[self._pair_column], self.contact.points[self._pair_point])
-        new_point = np.r_[True, self._pair_point[1:] != self._pair_point[:-1]] if keep.any() else np.zeros(0, bool)
-        self._segment_start = np.flatnonzero(new_point)
-        self._segment_id = np.cumsum(new_point) - 1
-        self._reference_pos = data.geom_xpos[hand.geom_ids].copy()
-        self._reference_mat = data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy()
-        return dist[keep], grad[keep]
+        if point.size:
+            # np.nonzero lists the pairs point-major: each point's best is a segmented min.
+            starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]])
+            best = np.repeat(np.minimum.reduceat(dist, starts), np.diff(np.r_[starts, point.size]))
+            keep = dist <= np.minimum(best + 2.0 * margin, np.take(self.reach, point) + margin)
+        else:
+            keep = np.zeros(0, dtype=bool)
+        candidates = _CandidatePairs(
+            point=point[keep], column=column[keep],
+            reference_pos=data.geom_xpos[hand.geom_ids].copy(),
+            reference_mat=data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy())
+        candidates.pairs = GeomPairs(hand.model, hand.geom_ids[candidates.column],
+                                     self.contact.points[candidates.point])
+        new_point = np.r_[True, candidates.point[1:] != candidates.point[:-1]] if keep.any() else np.zeros(0, bool)
+        candidates.segment_start = np.flatnonzero(new_point)
+        candidates.segment_id = np.cumsum(new_point) - 1
+        return candidates, dist[keep], grad[keep]
 
     def _geometry(self, configuration) -> dict[str, Any]:
         """What the contact term needs at this configuration apart from frozen gates: the
@@ -658,7 +687,7 @@ class ContactTask(_ResidualTask):
         pulling = np.flatnonzero(reached & ~satisfied)
         # Attractive residual: SDF - tol above the band, SDF below zero (inside the part).
         pulled = np.take(dist, pulling)
-        attract = pulled - _clip(pulled, 0.0, tol)
+        attract = pulled - clip_values(pulled, 0.0, tol)
         # Attractive points farther than d_a (or out of every part's reach) add
         # w_a (d_a - tol)^2, the residual's value at d_a, so L does not jump there.
         parked = self.n_attractive - int(np.count_nonzero(reached))
@@ -697,10 +726,10 @@ class ContactTask(_ResidualTask):
             attractive = np.take(self.contact.attractive, index)
         normals = np.take(self.contact.normals, index, axis=0)
         cos = np.abs(np.einsum("pi,pi->p", grad, normals))
-        off_line = np.abs(dist) * np.sqrt(_clip(1.0 - cos * cos, 0.0, 1.0))
+        off_line = np.abs(dist) * np.sqrt(clip_values(1.0 - cos * cos, 0.0, 1.0))
         radius = params.repulse_line_radius_m
-        s_cos = _clip((cos - params.tau_n) / params.gate_band_cos, 0.0, 1.0)
-        s_line = _clip((radius - off_line) / (0.25 * radius), 0.0, 1.0)
+        s_cos = clip_values((cos - params.tau_n) / params.gate_band_cos, 0.0, 1.0)
+        s_line = clip_values((radius - off_line) / (0.25 * radius), 0.0, 1.0)
         inside = dist < params.repulse_distance_m
         return np.where(~attractive & inside, s_cos * s_line, 0.0)
 
@@ -763,14 +792,21 @@ class ThumbContactTask(_ResidualTask):
         point = configuration.data.site_xpos[self.hand.thumb_site_id][None].copy()
         if not object_near(self.object_sdf, point)[0] and not self._frozen:
             return {"error": np.zeros(0), "point": point[:0], "grad": np.zeros((0, 3))}
-        # One SDF query per configuration, whatever the activation (refreezing re-evaluates).
+        # One SDF query per configuration, whatever the activation (refreezing re-evaluates);
+        # a penetration task on the same kinematics and object answers it with its samples.
         key = point.tobytes() + bytes([self.exact_sdf])
         if key != self._query_key:
-            self._query_value = object_query(self.object_sdf, point, self.exact_sdf)
+            shared = self.kinematics.shared.get(PenetrationTask.SHARED_KEY)
+            answer = None
+            if (shared is not None and shared.object_sdf is self.object_sdf
+                    and shared.exact_sdf == self.exact_sdf
+                    and shared.hand.thumb_site_id == self.hand.thumb_site_id):
+                answer = shared.object_queries(configuration)["thumb"]
+            self._query_value = answer or object_query(self.object_sdf, point, self.exact_sdf)
             self._query_key = key
         dist, grad = self._query_value
         # Within the attraction tolerance band [0, tol] above the surface the thumb touches.
-        residual = dist - _clip(dist, 0.0, self.tolerance)
+        residual = dist - clip_values(dist, 0.0, self.tolerance)
         true_active = np.abs(dist) < self.hand.attract_distance_m
         active = true_active if self._frozen is None else np.array([self._frozen])
         return {"error": self.sqrt_w * residual[active], "point": point[active], "grad": grad[active],
@@ -804,6 +840,9 @@ class PenetrationTask(_ResidualTask):
     turns into QP inequalities.
     """
 
+    SHARED_KEY = "penetration"
+    """Under this key in ``Kinematics.shared`` the task offers :meth:`object_queries`."""
+
     def __init__(self, hand: HandGeometry, kinematics: Kinematics, object_sdf: SignedDistanceField,
                  params: OptimizeParams):
         super().__init__(kinematics)
@@ -812,22 +851,53 @@ class PenetrationTask(_ResidualTask):
         self.sqrt_w = np.sqrt(params.lambda_i)
         self.margin = max(params.penetration_margin_m, 0.0)
         self.exact_sdf = True
+        self._queries_key: bytes | None = None
+        self._queries: dict[str, Any] | None = None
+        kinematics.shared.setdefault(self.SHARED_KEY, self)
 
-    def _evaluate(self, configuration):
+    def object_queries(self, configuration: mink.Configuration) -> dict[str, Any]:
+        """The object SDF at this configuration's hand samples near the object and at the
+        thumb point, from one query (cached per configuration and SDF mode).
+
+        Returns:
+            dict with ``samples_idx`` (S,), ``samples`` (S, 3), ``dist`` (S,), ``grad``
+            (S, 3) for the samples that can be within the margin, and ``thumb``: the
+            thumb point's (dist (1,), grad (1, 3)), or None when it lies off the grid.
+        """
+        key = configuration.data.qpos.tobytes() + bytes([self.exact_sdf])
+        if key == self._queries_key:
+            return self._queries
         data = configuration.data
         hand = self.hand
+        sdf = self.object_sdf
         # A geom whose bounding sphere is clear of the object (centre SDF > radius + margin)
         # has no sample within the margin: skip its samples (the SDF is 1-Lipschitz).
         centres = data.geom_xpos[hand.geom_ids]
-        candidate = object_near(self.object_sdf, centres)
-        centre_dist, _ = object_query(self.object_sdf, centres[candidate], self.exact_sdf)
+        candidate = object_near(sdf, centres)
+        centre_dist, _ = object_query(sdf, centres[candidate], self.exact_sdf, in_grid=True)
         close = np.zeros(len(centres), dtype=bool)
         close[np.flatnonzero(candidate)] = centre_dist < hand.bound_radius[candidate] + self.margin + 0.002
         samples_idx = np.flatnonzero(close[hand.sample_geom])
         samples = hand.sample_world(data, samples_idx)
-        keep = object_near(self.object_sdf, samples)
+        keep = object_near(sdf, samples)
         samples_idx, samples = samples_idx[keep], samples[keep]
-        dist, grad = object_query(self.object_sdf, samples, self.exact_sdf)
+        thumb = data.site_xpos[hand.thumb_site_id][None]
+        thumb_near = bool(object_near(sdf, thumb)[0])
+        # Every point's answer depends on that point alone, so the thumb rides along.
+        points = np.concatenate([samples, thumb]) if thumb_near else samples
+        dist, grad = object_query(sdf, points, self.exact_sdf, in_grid=True)
+        count = len(samples)
+        self._queries = {"samples_idx": samples_idx, "samples": samples, "dist": dist[:count],
+                         "grad": grad[:count],
+                         "thumb": (dist[count:], grad[count:]) if thumb_near else None}
+        self._queries_key = key
+        return self._queries
+
+    def _evaluate(self, configuration):
+        hand = self.hand
+        queries = self.object_queries(configuration)
+        samples_idx, samples = queries["samples_idx"], queries["samples"]
+        dist, grad = queries["dist"], queries["grad"]
         near = dist < self.margin
         inside = dist < 0.0
         return {"error": self.sqrt_w * dist[inside], "points": samples[inside], "grad": grad[inside],
