@@ -65,10 +65,10 @@ def closest_point_on_triangles(
     regions = [
         ((va <= 0) & (e43 >= 0) & (e56 >= 0), _EDGE_BC, b + (c - b) * t_bc[..., None]),
         ((vb <= 0) & (d2 >= 0) & (d6 <= 0), _EDGE_CA, a + ac * t_ca[..., None]),
-        ((d6 >= 0) & (d5 <= d6), _VERT_C, np.broadcast_to(c, closest.shape)),
+        ((d6 >= 0) & (d5 <= d6), _VERT_C, c),
         ((vc <= 0) & (d1 >= 0) & (d3 <= 0), _EDGE_AB, a + ab * t_ab[..., None]),
-        ((d3 >= 0) & (d4 <= d3), _VERT_B, np.broadcast_to(b, closest.shape)),
-        ((d1 <= 0) & (d2 <= 0), _VERT_A, np.broadcast_to(a, closest.shape)),
+        ((d3 >= 0) & (d4 <= d3), _VERT_B, b),
+        ((d1 <= 0) & (d2 <= 0), _VERT_A, a),
     ]
     for mask, code, point in regions:
         closest = np.where(mask[..., None], point, closest)
@@ -111,6 +111,11 @@ class MeshDistance:
         self._edge_normals = edge_normals
         self._vertex_normals = vertex_normals
         self._faces_unique_edges = np.asarray(fine.faces_unique_edges)
+        # Pseudo-normal of every (face, closest feature) in feature-code order, so a query
+        # picks its normal with one gather: face, vertices a b c, edges ab bc ca.
+        self._feature_normals = np.concatenate(
+            [face_normals[:, None], vertex_normals[self.faces], edge_normals[self._faces_unique_edges]],
+            axis=1)  # (F, 7, 3)
 
         # Samples: the centroid and a point near each corner of every (small) triangle.
         bary = np.array([[1 / 3, 1 / 3, 1 / 3], [0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]])
@@ -148,27 +153,22 @@ class MeshDistance:
         if cand is None:
             k = min(self.candidates, self._tree.n)
             _, idx = self._tree.query(p, k=k)
-            cand = self._sample_faces[idx.reshape(len(p), k)]  # (N,k)
-        valid = cand >= 0
-        cand = np.where(valid, cand, 0)
-        tri = self.vertices[self.faces[cand]]  # (N,k,3,3)
+            cand = np.take(self._sample_faces, idx.reshape(len(p), k))  # (N,k), all valid
+            valid = None
+        else:
+            valid = cand >= 0
+            cand = np.where(valid, cand, 0)
+        tri = np.take(self.vertices, np.take(self.faces, cand, axis=0), axis=0)  # (N,k,3,3)
         cp, feat = closest_point_on_triangles(p[:, None, :], tri[..., 0, :], tri[..., 1, :], tri[..., 2, :])
-        d2 = np.where(valid, ((p[:, None, :] - cp) ** 2).sum(-1), np.inf)
+        d2 = ((p[:, None, :] - cp) ** 2).sum(-1)
+        if valid is not None:
+            d2 = np.where(valid, d2, np.inf)
         best = d2.argmin(1)
         rows = np.arange(len(p))
         face = cand[rows, best]
         closest = cp[rows, best]
         feature = feat[rows, best]
-
-        pseudo = self._face_normals[face].copy()
-        corner = {_VERT_A: 0, _VERT_B: 1, _VERT_C: 2}
-        for code, col in corner.items():
-            m = feature == code
-            pseudo[m] = self._vertex_normals[self.faces[face[m], col]]
-        edge_col = {_EDGE_AB: 0, _EDGE_BC: 1, _EDGE_CA: 2}
-        for code, col in edge_col.items():
-            m = feature == code
-            pseudo[m] = self._edge_normals[self._faces_unique_edges[face[m], col]]
+        pseudo = self._feature_normals[face, feature]
 
         offset = p - closest
         unsigned = np.sqrt(d2[rows, best])
@@ -213,6 +213,10 @@ def grid_signed_distance(exact: MeshDistance, nodes: np.ndarray, spacing: float)
     values[far] = best * np.sign(values[anchor[:, 0], anchor[:, 1], anchor[:, 2]])
     return values
 
+
+# np.clip's Python wrapper costs more than the arithmetic on the few hundred points the
+# optimizer interpolates per call; the ufunc underneath is the same operation.
+_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
 
 # The 8 corners of a grid cell as (i, j, k) offsets in {0, 1}.
 _CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
@@ -307,7 +311,7 @@ class ObjectSDF:
         without its per-call overhead (the optimizer queries a few hundred points at a time).
         """
         shape = np.array(self.values.shape)
-        u = np.clip((points - self.origin) / self.spacing, 0.0, shape - 1)
+        u = _clip((points - self.origin) / self.spacing, 0.0, shape - 1)
         corner = np.minimum(u.astype(np.int64), shape - 2)
         frac = u - corner
         strides = np.array([shape[1] * shape[2], shape[2], 1])
@@ -334,12 +338,21 @@ class ObjectSDF:
         dist = np.full(len(points), np.inf)
         grad = np.empty((len(points), 3))
         inside = np.ones(len(points), dtype=bool) if all_in_grid else self.in_grid(points)
-        if inside.any():
+        if all_in_grid or inside.all():
+            # The optimizer's case: no masked copies.
+            vals = self._interpolate(points)
+            dist = vals[:, 0].copy()
+            norm = np.linalg.norm(vals[:, 1:], axis=1, keepdims=True)
+            grad = vals[:, 1:] / np.maximum(norm, 1e-12)
+            flat = norm[:, 0] < 1e-9  # a gradient-free node (e.g. a medial plane): ask the mesh
+            if flat.any():
+                grad[flat] = self.exact.query(points[flat])[2]
+        elif inside.any():
             vals = self._interpolate(points[inside])
             dist[inside] = vals[:, 0]
             norm = np.linalg.norm(vals[:, 1:], axis=1, keepdims=True)
             grad[inside] = vals[:, 1:] / np.maximum(norm, 1e-12)
-            flat = norm[:, 0] < 1e-9  # a gradient-free node (e.g. a medial plane): ask the mesh
+            flat = norm[:, 0] < 1e-9
             if flat.any():
                 grad[np.flatnonzero(inside)[flat]] = self.exact.query(points[inside][flat])[2]
         ask = ~inside

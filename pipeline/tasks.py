@@ -638,15 +638,16 @@ class ContactTask(_ResidualTask):
         and a point's nearest SDF B each change by at most m. A pair that is a point's
         nearest part within reach there (SDF = B < reach) therefore has, here,
         ``SDF <= min(B + 2 m, reach + m)``: those pairs are kept. The segment bounds
-        first drop pairs whose lower bound exceeds ``min(upper, reach) + 2 m``, which
-        keeps all of them.
+        (lower <= SDF, B <= upper) first drop pairs with ``lower > min(upper + 2 m,
+        reach + m)``, which keeps all of them and every point's nearest part where it can
+        matter (B <= reach + m).
         """
         hand = self.hand
         seg = segment_distances(data, hand.geom_ids, self._seg_axis, self._seg_half, self.contact.points)
         margin = self.margin
         lower = seg - self._seg_radius[None]
-        upper = np.minimum(seg.min(axis=1), self.reach)
-        point, column = np.nonzero(lower <= upper[:, None] + 2.0 * margin)
+        bound = np.minimum(seg.min(axis=1) + 2.0 * margin, self.reach + margin)
+        point, column = np.nonzero(lower <= bound[:, None])
         # Second pass on the survivors with exact distances.
         dist, grad = pair_signed_distance(hand.model, data, hand.geom_ids[column], self.contact.points[point])
         if point.size:
@@ -978,9 +979,12 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
         return None
     counts = np.bincount(hand.sample_geom, minlength=len(hand.geom_ids))
     starts = np.r_[0, np.cumsum(counts)[:-1]]
-    # Samples are stored geom by geom, so the samples of geom g are starts[g] + range(counts[g]).
-    sample = np.concatenate([starts[g] + np.arange(counts[g]) for g in own])
-    column = np.repeat(other, counts[own])
+    # Samples are stored geom by geom, so the samples of geom g are starts[g] + range(counts[g]):
+    # the concatenated ranges are a running count restarted at every pair.
+    repeats = counts[own]
+    first = np.r_[0, np.cumsum(repeats)[:-1]]
+    sample = np.arange(repeats.sum()) + np.repeat(starts[own] - first, repeats)
+    column = np.repeat(other, repeats)
     points = hand.sample_world(data, sample)
     inside_bound = np.linalg.norm(points - centres[column], axis=1) < hand.bound_radius[column]
     sample, column, points = sample[inside_bound], column[inside_bound], points[inside_bound]
