@@ -44,7 +44,7 @@ import tyro
 
 from pipeline.errors import InputError, StageError, UnknownNameError
 from pipeline.geometry import nearest_part
-from pipeline.grasps import GraspSet, read_grasp_json
+from pipeline.grasps import GraspSet, pose_distance, read_grasp_json
 from pipeline.io import write_text
 from pipeline.rank import ranking_order
 
@@ -167,12 +167,8 @@ def pose_errors(grasps: GraspSet, demo: GraspSet, index: np.ndarray | None = Non
         raise InputError(f"pose comparison needs the same hand: {grasps.hand} has joints "
                          f"{grasps.joint_names}, the demonstration ({demo.hand}) {demo.joint_names}")
     rows = np.arange(len(grasps)) if index is None else np.asarray(index, dtype=int)
-    distance = np.linalg.norm(grasps.palm_pos[rows] - demo.palm_pos[0], axis=1)
-    quats = grasps.palm_quat[rows] / np.linalg.norm(grasps.palm_quat[rows], axis=1, keepdims=True)
-    reference = demo.palm_quat[0] / np.linalg.norm(demo.palm_quat[0])
-    angle = 2.0 * np.arccos(np.clip(np.abs(quats @ reference), 0.0, 1.0))
-    joint_rms = np.sqrt(np.mean((grasps.joints[rows] - demo.joints[0]) ** 2, axis=1))
-    return distance, angle, joint_rms
+    return pose_distance(grasps.palm_pos[rows], grasps.palm_quat[rows], grasps.joints[rows],
+                         demo.palm_pos[0], demo.palm_quat[0], demo.joints[0])
 
 
 def first_correct_rank(order: np.ndarray, is_correct: Callable[[np.ndarray], np.ndarray],

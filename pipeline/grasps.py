@@ -161,3 +161,26 @@ def read_grasp_json(path: Path | str) -> dict[str, Any]:
         if key not in record:
             raise InputError(f"grasp file {path} lacks '{key}'; expected keys hand, palm, joints")
     return record
+
+
+def pose_distance(palm_pos: np.ndarray, palm_quat: np.ndarray, joints: np.ndarray,
+                  ref_pos: np.ndarray, ref_quat: np.ndarray, ref_joints: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance of M grasp poses to one reference pose of the same hand.
+
+    Args:
+        palm_pos: (M, 3) palm positions, metres.
+        palm_quat: (M, 4) palm orientations (w-first, any norm).
+        joints: (M, J) joint values.
+        ref_pos, ref_quat, ref_joints: (3,), (4,), (J,) the reference.
+
+    Returns:
+        palm distance (M,) metres, palm angle (M,) radians in [0, pi] (the rotation
+        between the two orientations), joint RMS (M,) radians.
+    """
+    palm_pos, palm_quat, joints = np.atleast_2d(palm_pos), np.atleast_2d(palm_quat), np.atleast_2d(joints)
+    distance = np.linalg.norm(palm_pos - ref_pos, axis=1)
+    quats = palm_quat / np.linalg.norm(palm_quat, axis=1, keepdims=True)
+    angle = 2.0 * np.arccos(np.clip(np.abs(quats @ (ref_quat / np.linalg.norm(ref_quat))), 0.0, 1.0))
+    joint_rms = np.sqrt(np.mean((joints - ref_joints) ** 2, axis=1))
+    return distance, angle, joint_rms

@@ -161,3 +161,36 @@ def test_grasps_of_another_hand_are_refused(mug, tmp_path):
     with pytest.raises(StageError, match="empty"):
         optimize_grasps(mug, contact_map, empty, allegro, tmp_path, OptimizeParams(), 0)
     assert not (tmp_path / "grasps.npz").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hand_name", ["allegro", "barrett"])
+def test_recovers_a_demonstration_from_a_nearby_start(mug, hand_name, tmp_path):
+    """A grasp's own contact map (the real --demo source) brings a nearby start back to it.
+
+    Starts a quarter of the issue's perturbation away (palm up to 5 mm and 5 deg, joint
+    noise 0.025 rad); the objective uses the demo map's own 5 mm contact band. The issue's
+    full perturbation recovers far less often: benchmarks/bench_optimize_recovery.py.
+    """
+    import dataclasses
+
+    from pipeline.params import SampleParams
+    from pipeline.recovery import (
+        Perturbation, RecoveryCriterion, demo_contact_map, perturb, run_trial, thumb_touching_demos)
+    from pipeline.sample import sample_grasps
+
+    hand = load_hand(hand_name)
+    sample_params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_rounds=1)
+    demos = thumb_touching_demos(mug, hand, grasp_qpos(hand, sample_grasps(mug, hand, tmp_path, sample_params, 0)), 10)
+    params = dataclasses.replace(OptimizeParams(), attract_tolerance_m=0.005, repulse_distance_m=0.005)
+    geometry = HandGeometry.from_hand(hand, params)
+    rng = np.random.default_rng(0)
+    criterion = RecoveryCriterion()
+    outcomes = []
+    for demo in demos:
+        optimizer = GraspOptimizer(geometry, ContactPoints.select(demo_contact_map(mug, hand, demo), params, 0),
+                                   mug.sdf, params)
+        start = perturb(hand, demo, rng, Perturbation().scaled(0.25, 0.25, 0.25))
+        outcomes.append(run_trial(optimizer, hand, demo, start).outcome(criterion))
+    assert len(demos) == 10
+    assert outcomes.count("recovered") >= 8, outcomes

@@ -1,0 +1,157 @@
+"""Recovery trials: does ``optimize`` find a known grasp again from its own contact map?
+
+A trial takes a demonstration (a grasp of the hand), builds its contact map with the real
+``contact --demo`` source, perturbs the demonstration (palm shift, palm turn, joint noise)
+and optimizes from there; it succeeds when the result is back within a stated distance of
+the demonstration. ``benchmarks/bench_optimize_recovery.py`` runs the issue's protocol and
+smaller perturbations; ``tests/test_optimize.py`` checks the local case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from pipeline.contact import build_contact_map
+from pipeline.grasps import pose_distance, write_grasp_json
+from pipeline.params import ContactParams
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+    """How far a trial's start is from the demonstration (the issue's defaults)."""
+
+    translation_m: float = 0.02
+    """Palm shift, uniform in [0, this] along a uniformly random direction, metres."""
+    rotation_deg: float = 20.0
+    """Palm turn about its body origin, uniform in [0, this] about a random axis, degrees."""
+    joint_std_rad: float = 0.1
+    """Standard deviation of the Gaussian noise on every independent DOF, radians (the
+    result is clipped to the DOF limits and mapped through the couplings)."""
+
+    def scaled(self, translation: float, rotation: float, joints: float) -> "Perturbation":
+        """This perturbation with each of its three parts multiplied by a factor."""
+        return Perturbation(self.translation_m * translation, self.rotation_deg * rotation,
+                            self.joint_std_rad * joints)
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryCriterion:
+    """When an optimized grasp counts as the demonstration found again (the issue's)."""
+
+    palm_mm: float = 5.0
+    """Largest palm position error, millimetres."""
+    angle_deg: float = 5.0
+    """Largest palm orientation error, degrees."""
+    joint_rms_rad: float = 0.1
+    """Largest RMS joint error (over every joint of the full vector), radians."""
+
+    def met(self, palm_mm: float, angle_deg: float, joint_rms_rad: float) -> bool:
+        return palm_mm < self.palm_mm and angle_deg < self.angle_deg and joint_rms_rad < self.joint_rms_rad
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialResult:
+    """One recovery trial.
+
+    Attributes:
+        palm_mm, angle_deg, joint_rms_rad: error of the optimized grasp to the demonstration.
+        residual: the optimized grasp's L.
+        demo_residual: L at the demonstration itself (same map and parameters).
+        iterations: QP solves the optimizer used.
+        start_moved: True if the result differs from the (clipped) start by more than
+            1 mm, 1 deg or 0.01 rad joint RMS (False: the optimizer could not leave it).
+    """
+
+    palm_mm: float
+    angle_deg: float
+    joint_rms_rad: float
+    residual: float
+    demo_residual: float
+    iterations: int
+    start_moved: bool
+
+    def outcome(self, criterion: RecoveryCriterion) -> str:
+        """'recovered', 'stuck' (never left the start), 'local minimum' (L above ten times
+        the demonstration's, and above 1e-6) or 'other optimum' (L as low as at the
+        demonstration, elsewhere: the map does not pin the pose down to the criterion)."""
+        if criterion.met(self.palm_mm, self.angle_deg, self.joint_rms_rad):
+            return "recovered"
+        if not self.start_moved:
+            return "stuck"
+        if self.residual > 10.0 * max(self.demo_residual, 1e-7) and self.residual > 1e-6:
+            return "local minimum"
+        return "other optimum"
+
+
+OUTCOMES = ("recovered", "stuck", "local minimum", "other optimum")
+
+
+def pose_error(hand: Any, found: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """(palm error mm, palm angle deg, joint RMS rad) between two configurations (nq,)."""
+    adr, joints = hand.palm_qpos_adr, hand.joint_qpos_adr
+    distance, angle, rms = pose_distance(found[adr:adr + 3], found[adr + 3:adr + 7], found[joints],
+                                         truth[adr:adr + 3], truth[adr + 3:adr + 7], truth[joints])
+    return 1e3 * float(distance[0]), float(np.degrees(angle[0])), float(rms[0])
+
+
+def perturb(hand: Any, qpos: np.ndarray, rng: np.random.Generator,
+            perturbation: Perturbation = Perturbation()) -> np.ndarray:
+    """A start (nq,) near the demonstration ``qpos`` (nq,), drawn from ``perturbation``."""
+    q = np.array(qpos, dtype=float)
+    adr = hand.palm_qpos_adr
+    shift = rng.normal(size=3)
+    q[adr:adr + 3] += rng.uniform(0.0, perturbation.translation_m) * shift / np.linalg.norm(shift)
+    axis = rng.normal(size=3)
+    turn, turned = np.zeros(4), np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn, axis / np.linalg.norm(axis),
+                              np.radians(rng.uniform(0.0, perturbation.rotation_deg)))
+    mujoco.mju_mulQuat(turned, turn, q[adr + 3:adr + 7])
+    q[adr + 3:adr + 7] = turned
+    dofs = hand.dofs_from_joints(q[hand.joint_qpos_adr])
+    dofs = dofs + rng.normal(0.0, perturbation.joint_std_rad, len(hand.dof_names))
+    q[hand.joint_qpos_adr] = hand.joints_from_dofs(np.clip(dofs, hand.dof_lower, hand.dof_upper))
+    return q
+
+
+def demo_contact_map(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParams = ContactParams(),
+                     seed: int = 0) -> Any:
+    """The real ``contact --demo`` map of the grasp ``qpos`` (nq,) of ``hand`` on ``obj``
+    (the grasp goes through a grasp JSON as a user's demonstration would)."""
+    adr = hand.palm_qpos_adr
+    record = {"hand": hand.name, "object": obj.name, "intent": "demo",
+              "palm": {"pos": qpos[adr:adr + 3].tolist(), "quat": qpos[adr + 3:adr + 7].tolist()},
+              "joints": {name: float(v) for name, v in zip(hand.joint_names, qpos[hand.joint_qpos_adr])}}
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        write_grasp_json(folder / "demo.json", record)
+        return build_contact_map(obj, "demo", folder / "contact", params, seed=seed, demo=folder / "demo.json")
+
+
+def thumb_touching_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` configurations of ``qpos`` (M, nq) whose thumb contact point lies
+    nearest the object surface (the thumb term assumes the thumb touches), (count, nq)."""
+    data = mujoco.MjData(hand.model)
+    thumb = np.empty((len(qpos), 3))
+    for i, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(hand.model, data)
+        thumb[i] = data.site_xpos[hand.thumb_site_id]
+    order = np.argsort(np.abs(obj.sdf.signed_distance(thumb)), kind="stable")
+    return np.asarray(qpos)[order[:count]]
+
+
+def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray) -> TrialResult:
+    """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
+    demonstration's contact map) and compares the result with ``demo`` (both (nq,))."""
+    demo_residual, _ = optimizer.evaluate(demo)
+    result = optimizer.optimize(start)
+    moved = pose_error(hand, result.qpos, optimizer.clip_to_limits(start))
+    return TrialResult(*pose_error(hand, result.qpos, demo), residual=float(result.residual),
+                       demo_residual=float(demo_residual), iterations=int(result.iterations),
+                       start_moved=bool(moved[0] > 1.0 or moved[1] > 1.0 or moved[2] > 0.01))
