@@ -78,23 +78,34 @@ def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers
 
 def scaling(objects: list[str], hands: list[str], intents: list[str]) -> str:
     params = load_params(SMALL)
-    configs = [("local", 1), ("local", 2), ("ray", 2)]
+    # (label, executor, jobs, Ray started before the clock): the last row is a batch sent to
+    # a Ray that is already up, as on a cluster; the one before it pays Ray's start-up.
+    configs = [("local", "local", 1, False), ("local", "local", 2, False),
+               ("ray (starts Ray)", "ray", 2, False), ("ray (Ray already up)", "ray", 2, True)]
     rows, base = [], None
-    for executor, jobs in configs:
+    for label, executor, jobs, warm in configs:
         runs = Path(tempfile.mkdtemp(prefix=f"bench_scale_{executor}{jobs}_"))
         ctx = RunContext(runs_dir=runs, params=params, seed=0, workers=1)
         waves = plan(objects, hands, intents, report=False)
-        start = time.perf_counter()
+        ray = None
         try:
+            if warm:
+                import ray
+
+                ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
+            start = time.perf_counter()
             results = run_waves(waves, ctx, runs / "reports", False, executor=executor, jobs=jobs)
+            wall = time.perf_counter() - start
         except Exception as error:  # noqa: BLE001 - Ray may be missing: say so in the report
-            rows.append([executor, jobs, "-", "-", "-", f"not run: {error}"])
+            rows.append([label, jobs, "-", "-", "-", f"not run: {error}"])
             continue
-        wall = time.perf_counter() - start
+        finally:
+            if ray is not None:
+                ray.shutdown()
         base = base or wall
         peak = max(r.peak_rss_mb for r in results)
         failed = sum(r.status == "failed" for r in results)
-        rows.append([executor, jobs, wall, base / wall, peak, f"{failed} failed of {len(results)} tasks"])
+        rows.append([label, jobs, wall, base / wall, peak, f"{failed} failed of {len(results)} tasks"])
         shutil.rmtree(runs, ignore_errors=True)
     header = ["executor", "jobs", "wall s", "speedup vs local x1", "peak RSS per worker MB", "tasks"]
     return markdown_table(header, rows)

@@ -198,7 +198,9 @@ class RayExecutor:
         except ImportError:
             raise InputError("--executor ray needs Ray: pip install 'contactgrasp[ray]'") from None
         self.ray = ray
-        if not ray.is_initialized():
+        # A Ray the caller started (a notebook, a benchmark, a driver script) stays up.
+        self.owns_ray = not ray.is_initialized()
+        if self.owns_ray:
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
             if address:
                 kwargs["address"] = address
@@ -213,7 +215,8 @@ class RayExecutor:
             yield self.ray.get(ref)
 
     def close(self) -> None:
-        self.ray.shutdown()
+        if self.owns_ray:
+            self.ray.shutdown()
 
 
 def run_waves(waves: list[list[Task]], ctx: RunContext, reports_dir: Path, force: bool,
