@@ -752,11 +752,17 @@ class ContactTask(_ResidualTask):
         return float(state["error"] @ state["error"] + state["constant"])
 
     def _jacobian(self, configuration, state):
+        # The rows g . J_p of the selected points and of those PenetrationLimit bounds
+        # (within the penetration margin) come from one pass over their union.
         sel = state["selected"]
+        margin = self.params.penetration_margin_m
+        near = np.flatnonzero(state["dist"] < margin)
+        union = np.union1d(sel, near)
         rows = self.kinematics.projected_rows(
-            configuration.data, self.hand.geom_body[state["column"][sel]],
-            self.contact.points[state["index"][sel]], state["grad"][sel])
-        return state["sign"][:, None] * rows
+            configuration.data, self.hand.geom_body[state["column"][union]],
+            self.contact.points[state["index"][union]], state["grad"][union])
+        state["near_rows"] = (margin, rows[np.searchsorted(union, near)])
+        return state["sign"][:, None] * rows[np.searchsorted(union, sel)]
 
     def l_grasp(self, configuration: mink.Configuration) -> float:
         """The paper's L_grasp at this configuration (the contact terms only)."""
@@ -905,11 +911,21 @@ class PenetrationTask(_ResidualTask):
                 "bodies": hand.geom_body[hand.sample_geom[samples_idx[inside]]],
                 "near_points": samples[near], "near_dist": dist[near], "near_grad": grad[near],
                 "near_bodies": hand.geom_body[hand.sample_geom[samples_idx[near]]],
+                # margin >= 0, so the samples inside are among the near ones
+                "inside_of_near": np.flatnonzero(inside[near]),
                 "depth": float(-dist.min(initial=0.0))}
 
+    def near_rows(self, configuration: mink.Configuration, state: dict[str, Any]) -> np.ndarray:
+        """(K, nv) rows ``grad SDF . J_s`` of the samples within the margin (cached in the
+        state): the limit's rows, and the task's Jacobian for the samples inside."""
+        if "near_rows" not in state:
+            self.kinematics.update(configuration.data)
+            state["near_rows"] = self.kinematics.projected_rows(
+                configuration.data, state["near_bodies"], state["near_points"], state["near_grad"])
+        return state["near_rows"]
+
     def _jacobian(self, configuration, state):
-        return self.sqrt_w * self.kinematics.projected_rows(
-            configuration.data, state["bodies"], state["points"], state["grad"])
+        return self.sqrt_w * self.near_rows(configuration, state)[state["inside_of_near"]]
 
 
 class PenetrationLimit(mink.Limit):
@@ -939,11 +955,13 @@ class PenetrationLimit(mink.Limit):
         hand_state = self.penetration.state(configuration)
         contact_state = self.contact.state(configuration)
         near = contact_state["dist"] < self.margin
-        rows_hand = kinematics.projected_rows(data, hand_state["near_bodies"], hand_state["near_points"],
-                                              hand_state["near_grad"])
-        rows_object = kinematics.projected_rows(
-            data, self.contact.hand.geom_body[contact_state["column"][near]],
-            self.contact.contact.points[contact_state["index"][near]], contact_state["grad"][near])
+        rows_hand = self.penetration.near_rows(configuration, hand_state)
+        # The contact task's Jacobian pass computed these rows too when its margin is ours.
+        margin, rows_object = contact_state.get("near_rows", (None, None))
+        if margin != self.margin:
+            rows_object = kinematics.projected_rows(
+                data, self.contact.hand.geom_body[contact_state["column"][near]],
+                self.contact.contact.points[contact_state["index"][near]], contact_state["grad"][near])
         if len(rows_hand) + len(rows_object) == 0:
             return mink.Constraint()
         G = np.concatenate([-rows_hand, rows_object])
@@ -1021,9 +1039,10 @@ class SelfCollisionTask(_ResidualTask):
         points = hand.sample_world(data, state["sample"])
         own = hand.geom_body[hand.sample_geom[state["sample"]]]
         other = hand.geom_body[state["column"]]
-        rows = (self.kinematics.projected_rows(data, own, points, state["grad"])
-                - self.kinematics.projected_rows(data, other, points, state["grad"]))
-        return self.sqrt_w * rows
+        count = len(points)
+        both = self.kinematics.projected_rows(data, np.concatenate([own, other]), np.concatenate([points, points]),
+                                              np.concatenate([state["grad"], state["grad"]]))
+        return self.sqrt_w * (both[:count] - both[count:])
 
 
 class StepLimit(mink.Limit):
