@@ -391,9 +391,10 @@ class _ResidualTask(mink.Task):
     from :meth:`_jacobian`.
 
     ``compute_error`` returns the weighted residual ``e`` (the task adds ``|e|^2`` to L)
-    and ``compute_jacobian`` its derivative ``de/dqvel``. The state of the last two
-    configurations stays cached (a rejected LM step returns to the previous one), and a
-    Jacobian is computed from the cached state without evaluating distances again.
+    and ``compute_jacobian`` its derivative ``de/dqvel``. The states of the two most
+    recently used configurations stay cached (a rejected LM step returns to the previous
+    one), and a Jacobian is computed from the cached state without evaluating distances
+    again.
     """
 
     def __init__(self, kinematics: Kinematics):
@@ -411,12 +412,14 @@ class _ResidualTask(mink.Task):
     def state(self, configuration: mink.Configuration, jacobian: bool = False) -> dict[str, Any]:
         """The cached evaluation at the configuration's q (with "jacobian" if asked)."""
         key = configuration.data.qpos.tobytes() + self._gate_version.to_bytes(8, "little")
-        state = self._cache.get(key)
+        state = self._cache.pop(key, None)
         if state is None:
             state = self._evaluate(configuration)
             if len(self._cache) >= 2:
                 self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = state
+        # Least recently used goes first: after refused steps the LM loop keeps coming back
+        # to its current point while trying new ones.
+        self._cache[key] = state
         if jacobian and "jacobian" not in state:
             self.kinematics.update(configuration.data)
             state["jacobian"] = self._jacobian(configuration, state)
