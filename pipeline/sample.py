@@ -504,6 +504,7 @@ class GraspSampler:
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
         self.geom_half_extent = _geom_half_extents(model, self.geom_ids)
         self.geom_body = self.kin.body_index[model.geom_bodyid[self.geom_ids]]
+        self.geom_local_mat = _quat_to_mat(model.geom_quat[self.geom_ids])
         # Body pairs that already overlap in the hand's own open pose are a property of the
         # model (a thumb link seated in the palm), not of a grasp: they are not self-collisions.
         self.structural_pairs: set[tuple[int, int]] = set()
@@ -693,13 +694,14 @@ class GraspSampler:
 
     def anneal(self, centre: np.ndarray, frame: np.ndarray,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Runs one chain per seed; returns the best ``keep_per_seed`` unique legal states.
+        """Runs one chain per seed; returns its best ``keep_per_seed + spare_per_seed`` unique
+        legal states, lowest energy first.
 
         Returns:
-            values (B, keep, V) and energies (B, keep) (+inf where a chain found fewer).
+            values (B, L, V) and energies (B, L) (+inf where a chain found fewer).
         """
         p = self.params
-        batch, keep = len(centre), p.keep_per_seed
+        batch, keep = len(centre), p.keep_per_seed + p.spare_per_seed
         current = np.tile(np.concatenate([[0.0, 0.0, 0.0], self.amp_open]), (batch, 1))
         xpos, xmat = self.configure(centre, frame, current)
         # The chains rank states by the grid's energy (within 0.5 mm of the exact distances, 99 %
@@ -821,10 +823,8 @@ class GraspSampler:
         Returns:
             hit (M,): True where bodies of the hand overlap deeper than ``self_collision_depth_m``;
             involved (M, K): the DOFs driving those bodies; depth (M, nb): the deepest object
-            surface sample inside each body's geoms (order ``HandKinematics.body_ids``), metres.
+            surface sample inside each body's geoms (:meth:`object_depth`), metres.
         """
-        from pipeline.geometry import pair_signed_distance
-
         model = self.hand.model
         data = mujoco.MjData(model)
         collides = np.zeros(model.ngeom, dtype=bool)
@@ -848,34 +848,74 @@ class GraspSampler:
                 if (min(a, b), max(a, b)) not in self.structural_pairs:
                     hit[i] = True
                     involved[i] |= self.body_drives[self.kin.body_index[a]] | self.body_drives[self.kin.body_index[b]]
+        return hit, involved, self.object_depth(geom_pos, geom_mat)
+
+    def fixed_bodies_too_deep(self, palm_pos: np.ndarray, palm_mat: np.ndarray,
+                              dofs: np.ndarray) -> np.ndarray:
+        """(M,) True where a body that no DOF moves (the palm) is deeper in the object than the
+        final check allows: auto-close and the retries cannot change that, so such a state is
+        rejected before them. Same measurements as the final check (dense hand points and
+        object samples), on the fixed bodies only."""
+        limit = self.params.max_penetration_m - self.params.check_margin_m
+        fixed = ~self.body_drives.any(axis=1)  # (nb,)
+        xpos, xmat = self.kin.forward(palm_pos, palm_mat, self.hand.joints_from_dofs(dofs))
+        clearance = self.body_clearance(xpos, xmat, self.dense, bodies=np.broadcast_to(fixed, xpos.shape[:2]))
+        columns = np.flatnonzero(fixed[self.geom_body])
+        body_mat = xmat[:, self.geom_body[columns]]  # (M, G', 3, 3)
+        geom_pos = np.zeros((len(xpos), len(self.geom_ids), 3))
+        geom_mat = np.zeros((len(xpos), len(self.geom_ids), 9))
+        geom_pos[:, columns] = xpos[:, self.geom_body[columns]] + np.einsum(
+            "mgij,gj->mgi", body_mat, self.hand.model.geom_pos[self.geom_ids[columns]])
+        geom_mat[:, columns] = (body_mat @ self.geom_local_mat[columns]).reshape(len(xpos), -1, 9)
+        depth = self.object_depth(geom_pos, geom_mat, columns)
+        return ((clearance < -limit) | (depth > limit))[:, fixed].any(axis=1)
+
+    def object_depth(self, geom_pos: np.ndarray, geom_mat: np.ndarray,
+                     columns: np.ndarray | None = None) -> np.ndarray:
+        """Deepest object surface sample inside each body's collision geoms.
+
+        Args:
+            geom_pos: (M, G, 3) and geom_mat: (M, G, 9) world poses of the geoms ``geom_ids``.
+            columns: optional indices into ``geom_ids`` of the geoms to measure (the others
+                count as empty).
+
+        Returns:
+            (M, nb) metres, 0 where no sample is inside (order ``HandKinematics.body_ids``).
+        """
+        from pipeline.geometry import pair_signed_distance
+
+        columns = np.arange(len(self.geom_ids)) if columns is None else np.asarray(columns, dtype=int)
+        geom_pos, geom_mat = geom_pos[:, columns], geom_mat[:, columns]
+        grasps, count = len(geom_pos), len(columns)
+        depth = np.zeros((grasps, len(self.kin.body_ids)))
+        if grasps == 0 or count == 0:
+            return depth
         # Object points against the geoms of every grasp at once: (grasp, geom) pairs whose
         # bounding sphere holds object points; the pair distances see the grasps' geom poses
-        # through one stacked view (geom k of grasp i at row i * G + k).
-        depth = np.zeros((len(qpos), len(self.kin.body_ids)))
-        count = len(self.geom_ids)
-        reach = np.broadcast_to(self.geom_radius + 1e-6, (len(qpos), count)).reshape(-1)
+        # through one stacked view (geom k of grasp i at row i * count + k).
+        reach = np.broadcast_to(self.geom_radius[columns] + 1e-6, (grasps, count)).reshape(-1)
         hits = self.object_tree.query_ball_point(geom_pos.reshape(-1, 3), reach)
         sizes = np.array([len(h) for h in hits], dtype=int)
-        rows = np.zeros(0, dtype=int)
-        if sizes.sum():
-            rows = np.repeat(np.arange(len(sizes)), sizes)
-            points = self.object_points[np.concatenate([np.asarray(h, dtype=int) for h in hits if len(h)])]
-            # Only points inside a geom's local bounding box can be inside the geom (the others
-            # are outside it, and a grasp without any point inside has depth 0).
-            rot = geom_mat.reshape(-1, 3, 3)[rows]
-            local = np.einsum("pji,pj->pi", rot, points - geom_pos.reshape(-1, 3)[rows])
-            inside_box = np.all(np.abs(local) <= self.geom_half_extent[rows % count], axis=1)
-            rows, points = rows[inside_box], points[inside_box]
-        if rows.size:
-            stacked_model = _StackedGeoms(np.tile(model.geom_type[self.geom_ids], len(qpos)),
-                                          np.tile(model.geom_size[self.geom_ids], (len(qpos), 1)))
-            stacked_data = _StackedPoses(geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 9))
-            dist, _ = pair_signed_distance(stacked_model, stacked_data, rows, points)
-            deepest = np.full(depth.shape, np.inf)
-            np.minimum.at(deepest, (rows // count, self.geom_body[rows % count]), dist)
-            depth = np.where(deepest < 0.0, -deepest, 0.0)
-        return hit, involved, depth
-
+        if sizes.sum() == 0:
+            return depth
+        rows = np.repeat(np.arange(len(sizes)), sizes)
+        points = self.object_points[np.concatenate([np.asarray(h, dtype=int) for h in hits if len(h)])]
+        # Only points inside a geom's local bounding box can be inside the geom (the others
+        # are outside it, and a grasp without any point inside has depth 0).
+        rot = geom_mat.reshape(-1, 3, 3)[rows]
+        local = np.einsum("pji,pj->pi", rot, points - geom_pos.reshape(-1, 3)[rows])
+        inside_box = np.all(np.abs(local) <= self.geom_half_extent[columns][rows % count], axis=1)
+        rows, points = rows[inside_box], points[inside_box]
+        if rows.size == 0:
+            return depth
+        model = self.hand.model
+        ids = self.geom_ids[columns]
+        stacked_model = _StackedGeoms(np.tile(model.geom_type[ids], grasps), np.tile(model.geom_size[ids], (grasps, 1)))
+        stacked_data = _StackedPoses(geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 9))
+        dist, _ = pair_signed_distance(stacked_model, stacked_data, rows, points)
+        deepest = np.full(depth.shape, np.inf)
+        np.minimum.at(deepest, (rows // count, self.geom_body[columns][rows % count]), dist)
+        return np.where(deepest < 0.0, -deepest, 0.0)
 
 def _geom_half_extents(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
     """(G, 3) half extents of the primitive geoms' bounding boxes in their own frames, metres."""
@@ -970,26 +1010,21 @@ class _Round:
     counts: dict[str, int]
 
 
-def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator) -> _Round:
-    """Seeds ``n_points`` approach points, anneals, auto-closes and checks; keeps what passes."""
+def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarray,
+                     values: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Auto-closes annealed states and runs the final checks on them.
+
+    Args:
+        centre: (M, 3) seed palm centres; frame: (M, 3, 3) seed approach frames.
+        values: (M, V) annealed search variables.
+
+    Returns:
+        ok (M,): the grasps that pass every check; and a dict of (M, ...) arrays: palm_pos,
+        palm_quat, joints, dofs, energy, penetration, and the rejection masks penetration,
+        joint_limits, self_collision, few_contacts.
+    """
     hand, params = sampler.hand, sampler.params
-    points, normals = sample_surface(sampler.obj.mesh, n_points, rng)
-    rolls = np.deg2rad(np.asarray(params.roll_angles_deg, dtype=float))
-    dists = np.asarray(params.approach_distances_m, dtype=float)
-    # Seeds in (point, roll, distance) order.
-    pi, ri, di = (g.ravel() for g in np.meshgrid(np.arange(n_points), np.arange(len(rolls)),
-                                                  np.arange(len(dists)), indexing="ij"))
-    seed_point, seed_theta, seed_distance = points[pi], rolls[ri], dists[di]
-    frame = sampler.seed_frames(seed_point, normals[pi], seed_theta)
-    centre = seed_point + seed_distance[:, None] * normals[pi]
-
-    values, energies = sampler.anneal(centre, frame, rng)
-    chain = np.repeat(np.arange(len(centre)), params.keep_per_seed)
-    values, energies = values.reshape(-1, values.shape[-1]), energies.reshape(-1)
-    found = np.isfinite(energies)
-    chain, values = chain[found], values[found]
-
-    palm_pos, palm_mat = sampler.palm_pose(centre[chain], frame[chain], values)
+    palm_pos, palm_mat = sampler.palm_pose(centre, frame, values)
     palm_quat = _mat_to_quat(palm_mat)
     dofs = sampler.auto_close(palm_pos, palm_mat, sampler.dofs_from_amplitudes(values[:, 3:]))
 
@@ -1035,20 +1070,104 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
     object_depth = object_depth.max(axis=1, initial=0.0)
     touching = np.sum(clearance <= params.contact_part_distance_m, axis=1) >= params.min_contact_parts
     penetration = np.maximum(hand_depth, object_depth)
-    energy = sampler.contact_energy(xpos, xmat)
 
     lower, upper = np.asarray(hand.joint_lower), np.asarray(hand.joint_upper)
     within_limits = np.all((joints >= lower - 1e-9) & (joints <= upper + 1e-9), axis=1)
     # The check samples the surfaces, so it can only underestimate the depth: keep a margin.
     shallow = penetration <= limit
     ok = within_limits & shallow & ~self_hit & touching
+    return ok, {"palm_pos": palm_pos, "palm_quat": palm_quat, "joints": joints, "dofs": dofs,
+                "energy": sampler.contact_energy(xpos, xmat), "penetration": penetration,
+                "rejected_penetration": ~shallow, "rejected_joint_limits": ~within_limits,
+                "rejected_self_collision": self_hit, "rejected_few_contacts": ~touching}
+
+
+def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator,
+                  wanted: int | None = None) -> _Round:
+    """Seeds ``n_points`` approach points, anneals, auto-closes and checks; keeps what passes.
+
+    The best ``keep_per_seed`` states of every chain are auto-closed and checked first. While
+    the round holds fewer than ``wanted`` grasps, chains that lost some to the checks try
+    their next-best listed states (``spare_per_seed`` of them, best first), so that each chain
+    still gives at most ``keep_per_seed`` grasps: cheaper than annealing new seeds.
+    """
+    params = sampler.params
+    points, normals = sample_surface(sampler.obj.mesh, n_points, rng)
+    rolls = np.deg2rad(np.asarray(params.roll_angles_deg, dtype=float))
+    dists = np.asarray(params.approach_distances_m, dtype=float)
+    # Seeds in (point, roll, distance) order.
+    pi, ri, di = (g.ravel() for g in np.meshgrid(np.arange(n_points), np.arange(len(rolls)),
+                                                  np.arange(len(dists)), indexing="ij"))
+    seed_point, seed_theta, seed_distance = points[pi], rolls[ri], dists[di]
+    frame = sampler.seed_frames(seed_point, normals[pi], seed_theta)
+    centre = seed_point + seed_distance[:, None] * normals[pi]
+
+    values, energies = sampler.anneal(centre, frame, rng)  # (B, L, V), (B, L); sorted, inf last
+    batch, listed = energies.shape
+    # States whose palm is already too deep can never pass (nothing moves the palm): they are
+    # rejected before auto-close, so the chain's next state takes their place.
+    usable = np.isfinite(energies)
+    prechecked = np.zeros_like(usable)
+
+    kept = np.zeros(batch, dtype=int)  # grasps each chain gave so far
+    next_slot = np.zeros(batch, dtype=int)  # its first listed state not tried yet
+    palm_rejections = 0
+    parts: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []
+    while True:
+        # Each chain short of keep_per_seed grasps takes as many of its next usable states.
+        slots = np.minimum(next_slot[:, None] + np.arange(listed)[None, :], listed)  # (B, L)
+        ahead = np.take_along_axis(np.pad(usable, ((0, 0), (0, 1))), slots, axis=1)
+        take = ahead & (np.cumsum(ahead, axis=1) <= (params.keep_per_seed - kept)[:, None])
+        chain, column = np.nonzero(take)
+        if chain.size == 0:
+            break
+        slot = slots[chain, column]
+        fresh = ~prechecked[chain, slot]
+        if fresh.any():  # pick again once the new picks' palms have been checked
+            c, k = chain[fresh], slot[fresh]
+            palm_pos, palm_mat = sampler.palm_pose(centre[c], frame[c], values[c, k])
+            usable[c, k] = ~sampler.fixed_bodies_too_deep(palm_pos, palm_mat,
+                                                          sampler.dofs_from_amplitudes(values[c, k, 3:]))
+            prechecked[c, k] = True
+            if not usable[c, k].all():
+                continue
+        # The states passed over on the way (palm too deep) count as rejected candidates.
+        last = np.full(batch, -1)
+        np.maximum.at(last, chain, column)
+        passed = (np.arange(listed)[None, :] <= last[:, None]) & ~ahead
+        passed &= np.isfinite(np.take_along_axis(np.pad(energies, ((0, 0), (0, 1)), constant_values=np.inf),
+                                                 slots, axis=1))
+        palm_rejections += int(passed.sum())
+        next_slot += last + 1
+        ok, result = _close_and_check(sampler, centre[chain], frame[chain], values[chain, slot])
+        parts.append((chain, slot, result | {"ok": ok}))
+        np.add.at(kept, chain[ok], 1)
+        if wanted is None or int(kept.sum()) >= wanted:
+            break
+
+    counts = {"seeds": int(batch), "candidates": palm_rejections, "grasps": 0,
+              "rejected_penetration": palm_rejections, "rejected_joint_limits": 0,
+              "rejected_self_collision": 0, "rejected_few_contacts": 0}
+    if not parts:  # every listed state of every chain rejected (or none found)
+        empty = np.zeros((0, 3))
+        return _Round(empty, np.zeros((0, 4)), np.zeros((0, len(sampler.hand.joint_names))),
+                      np.zeros((0, len(sampler.dof_lower))), np.zeros(0), np.zeros(0), empty,
+                      np.zeros(0), np.zeros(0), counts)
+    # Grasps in (chain, listed rank) order, whatever pass found them.
+    chain = np.concatenate([p[0] for p in parts])
+    slot = np.concatenate([p[1] for p in parts])
+    result = {key: np.concatenate([p[2][key] for p in parts]) for key in parts[0][2]}
+    order = np.lexsort((slot, chain))
+    chain, result = chain[order], {key: value[order] for key, value in result.items()}
+    ok = result["ok"]
     src = chain[ok]
-    counts = {"seeds": int(len(centre)), "candidates": int(len(chain)), "grasps": int(ok.sum()),
-              "rejected_penetration": int(np.sum(~shallow)),
-              "rejected_joint_limits": int(np.sum(~within_limits)),
-              "rejected_self_collision": int(np.sum(self_hit)),
-              "rejected_few_contacts": int(np.sum(~touching))}
-    return _Round(palm_pos[ok], palm_quat[ok], joints[ok], dofs[ok], energy[ok], penetration[ok],
+    counts["candidates"] += int(len(chain))
+    counts["grasps"] = int(ok.sum())
+    for key in counts:
+        if key.startswith("rejected_"):
+            counts[key] += int(result[key].sum())
+    return _Round(result["palm_pos"][ok], result["palm_quat"][ok], result["joints"][ok],
+                  result["dofs"][ok], result["energy"][ok], result["penetration"][ok],
                   seed_point[src], seed_theta[src], seed_distance[src], counts)
 
 
@@ -1089,7 +1208,7 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     sampler = GraspSampler(obj, hand, params)
     per_point = params.keep_per_seed * len(params.roll_angles_deg) * len(params.approach_distances_m)
 
-    rounds = [_sample_round(sampler, params.n_approach_points, rng)]
+    rounds = [_sample_round(sampler, params.n_approach_points, rng, params.min_grasps)]
     while len(rounds) < params.max_rounds:
         have = sum(r.counts["grasps"] for r in rounds)
         if have >= params.min_grasps:
@@ -1097,7 +1216,7 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
         points_so_far = sum(r.counts["seeds"] for r in rounds) * params.keep_per_seed // per_point
         grasps_per_point = max(have / max(points_so_far, 1), 1.0)  # >= 1: a bounded next round
         missing = int(math.ceil(1.1 * (params.min_grasps - have) / grasps_per_point))
-        rounds.append(_sample_round(sampler, max(1, missing), rng))
+        rounds.append(_sample_round(sampler, max(1, missing), rng, params.min_grasps - have))
 
     def stack(name: str) -> np.ndarray:
         return np.concatenate([getattr(r, name) for r in rounds])

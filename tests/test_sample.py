@@ -379,3 +379,35 @@ def test_penetration_back_off_keeps_more_grasps_within_the_bound(prepared, tmp_p
     with_back_off = sample_grasps(prepared, hand, tmp_path / "with", one_round, seed=2)
     assert len(with_back_off) > len(without)
     check_grasp_set(prepared, hand, with_back_off, len(without) + 1, audit=40)
+
+
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_palm_pre_check_agrees_with_the_final_check(prepared, hand_name):
+    """States rejected before auto-close (palm too deep) are exactly those the final check would
+    reject for their palm: same dense points, same object samples, MuJoCo's geom poses there."""
+    hand = load_hand(hand_name)
+    sampler = GraspSampler(prepared, hand, SampleParams())
+    points, normals = sample_surface(prepared.mesh, 96, np.random.default_rng(6))
+    frame = sampler.seed_frames(points, normals, np.zeros(96))
+    values = np.tile(np.concatenate([[0.0, 0.0, 0.0], sampler.amp_open]), (96, 1))
+    values[:, 0] = np.random.default_rng(7).uniform(-0.02, 0.04, 96)  # some palms sink in
+    palm_pos, palm_mat = sampler.palm_pose(points + 0.02 * normals, frame, values)
+    dofs = sampler.dofs_from_amplitudes(values[:, 3:])
+    rejected = sampler.fixed_bodies_too_deep(palm_pos, palm_mat, dofs)
+
+    fixed = ~sampler.body_drives.any(axis=1)
+    joints = hand.joints_from_dofs(dofs)
+    quat = np.stack([_quat_of(m) for m in palm_mat])
+    _, _, object_depth = sampler.hand_checks(hand.qpos(palm_pos, quat, joints))
+    xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
+    clearance = sampler.body_clearance(xpos, xmat, sampler.dense)
+    limit = sampler.params.max_penetration_m - sampler.params.check_margin_m
+    expected = ((clearance < -limit) | (object_depth > limit))[:, fixed].any(axis=1)
+    assert 5 <= expected.sum() <= 91  # both outcomes occur
+    np.testing.assert_array_equal(rejected, expected)
+
+
+def _quat_of(mat):
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(mat).reshape(9))
+    return quat

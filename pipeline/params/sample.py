@@ -44,6 +44,11 @@ class SampleParams:
     """Palm distance from the surface (paper: 0, 1, 2, 3 cm)."""
     keep_per_seed: int = 2
     """Best grasps of each annealing run that join D (paper: top 2)."""
+    spare_per_seed: int = 2
+    """Further unique states each annealing run lists (GraspIt!'s planner keeps a list of best
+    unique solutions): when one of a run's best ``keep_per_seed`` fails the checks, its
+    next-best states are tried, best first, while the round is short of grasps; a run still
+    gives at most ``keep_per_seed`` grasps."""
     max_penetration_m: float = 0.002
     """Grasps whose hand penetrates the object deeper than this are rejected (issue: 2 mm)."""
     check_margin_m: float = 0.0008
