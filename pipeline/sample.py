@@ -505,6 +505,8 @@ class GraspSampler:
         self.geom_half_extent = _geom_half_extents(model, self.geom_ids)
         self.geom_body = self.kin.body_index[model.geom_bodyid[self.geom_ids]]
         self.geom_local_mat = _quat_to_mat(model.geom_quat[self.geom_ids])
+        self.ball_column, self.ball_centre, self.ball_radius = _covering_balls(
+            self.geom_half_extent, self.geom_radius)
         # Body pairs that already overlap in the hand's own open pose are a property of the
         # model (a thumb link seated in the palm), not of a grasp: they are not self-collisions.
         self.structural_pairs: set[tuple[int, int]] = set()
@@ -891,14 +893,21 @@ class GraspSampler:
         if grasps == 0 or count == 0:
             return depth
         # Object points against the geoms of every grasp at once: (grasp, geom) pairs whose
-        # bounding sphere holds object points; the pair distances see the grasps' geom poses
+        # covering balls hold object points; the pair distances see the grasps' geom poses
         # through one stacked view (geom k of grasp i at row i * count + k).
-        reach = np.broadcast_to(self.geom_radius[columns] + 1e-6, (grasps, count)).reshape(-1)
-        hits = self.object_tree.query_ball_point(geom_pos.reshape(-1, 3), reach)
+        position_of = np.full(len(self.geom_ids), -1)
+        position_of[columns] = np.arange(count)
+        balls = np.flatnonzero(position_of[self.ball_column] >= 0)
+        ball_geom = position_of[self.ball_column[balls]]  # (S,) index into columns
+        ball_rot = geom_mat.reshape(grasps, count, 3, 3)[:, ball_geom]  # (M, S, 3, 3)
+        centres = geom_pos[:, ball_geom] + np.einsum("msij,sj->msi", ball_rot, self.ball_centre[balls])
+        reach = np.broadcast_to(self.ball_radius[balls] + 1e-6, (grasps, len(balls))).reshape(-1)
+        hits = self.object_tree.query_ball_point(centres.reshape(-1, 3), reach)
         sizes = np.array([len(h) for h in hits], dtype=int)
         if sizes.sum() == 0:
             return depth
-        rows = np.repeat(np.arange(len(sizes)), sizes)
+        ball_rows = np.repeat(np.arange(len(sizes)), sizes)  # grasp * S + ball
+        rows = (ball_rows // len(balls)) * count + ball_geom[ball_rows % len(balls)]
         points = self.object_points[np.concatenate([np.asarray(h, dtype=int) for h in hits if len(h)])]
         # Only points inside a geom's local bounding box can be inside the geom (the others
         # are outside it, and a grasp without any point inside has depth 0).
@@ -916,6 +925,36 @@ class GraspSampler:
         deepest = np.full(depth.shape, np.inf)
         np.minimum.at(deepest, (rows // count, self.geom_body[columns][rows % count]), dist)
         return np.where(deepest < 0.0, -deepest, 0.0)
+
+
+def _covering_balls(half_extent: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Balls that together cover each geom's local bounding box, for tighter neighbour queries.
+
+    A flat palm box's bounding sphere holds several times more object samples than the box:
+    the box is tiled into near-cubic sub-boxes (side about twice its smallest half extent),
+    each covered by its own bounding ball. A geom left whole keeps its bounding sphere.
+
+    Args:
+        half_extent: (G, 3) half extents of the geoms' local bounding boxes, metres.
+        radius: (G,) the geoms' bounding-sphere radii, metres.
+
+    Returns:
+        geom (S,) index of each ball's geom, centre (S, 3) in the geom frame, radius (S,).
+    """
+    geoms, centres, radii = [], [], []
+    for g, (half, whole) in enumerate(zip(half_extent, radius)):
+        pieces = np.maximum(1, np.ceil(half / max(half.min(), 1e-6) - 1e-9)).astype(int)
+        if pieces.prod() == 1:
+            geoms.append(g), centres.append(np.zeros(3)), radii.append(float(whole))
+            continue
+        sub = half / pieces
+        axes = [(-half[i] + sub[i] * (2 * np.arange(pieces[i]) + 1)) for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        geoms += [g] * len(grid)
+        centres += list(grid)
+        radii += [float(np.linalg.norm(sub))] * len(grid)
+    return np.array(geoms, dtype=int), np.array(centres), np.array(radii)
+
 
 def _geom_half_extents(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
     """(G, 3) half extents of the primitive geoms' bounding boxes in their own frames, metres."""
