@@ -27,6 +27,10 @@ from scipy.spatial import cKDTree
 from pipeline.errors import StageError
 from pipeline.io import load_npz, save_npz
 
+# np.clip's Python wrapper costs more than the arithmetic on the few hundred points
+# the optimizer queries per call; the ufunc underneath is the same operation.
+_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
+
 # Feature codes of the closest point on a triangle (a, b, c) = face vertices (0, 1, 2).
 _FACE, _VERT_A, _VERT_B, _VERT_C, _EDGE_AB, _EDGE_BC, _EDGE_CA = range(7)
 
@@ -54,10 +58,10 @@ def closest_point_on_triangles(
         denom = va + vb + vc
         v_face = np.where(denom != 0, vb / denom, 0.0)
         w_face = np.where(denom != 0, vc / denom, 0.0)
-        t_ab = np.clip(np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0), 0, 1)
-        t_ca = np.clip(np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0), 0, 1)
+        t_ab = _clip(np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0), 0, 1)
+        t_ca = _clip(np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0), 0, 1)
         e43, e56 = d4 - d3, d5 - d6
-        t_bc = np.clip(np.where(e43 + e56 != 0, e43 / (e43 + e56), 0.0), 0, 1)
+        t_bc = _clip(np.where(e43 + e56 != 0, e43 / (e43 + e56), 0.0), 0, 1)
 
     closest = a + ab * v_face[..., None] + ac * w_face[..., None]
     feature = np.full(d1.shape, _FACE, dtype=np.int8)
@@ -71,7 +75,7 @@ def closest_point_on_triangles(
         ((d1 <= 0) & (d2 <= 0), _VERT_A, a),
     ]
     for mask, code, point in regions:
-        closest = np.where(mask[..., None], point, closest)
+        np.copyto(closest, point, where=mask[..., None])
         feature[mask] = code
     return closest, feature
 
@@ -214,10 +218,6 @@ def grid_signed_distance(exact: MeshDistance, nodes: np.ndarray, spacing: float)
     return values
 
 
-# np.clip's Python wrapper costs more than the arithmetic on the few hundred points the
-# optimizer interpolates per call; the ufunc underneath is the same operation.
-_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)
-
 # The 8 corners of a grid cell as (i, j, k) offsets in {0, 1}.
 _CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
@@ -316,10 +316,14 @@ class ObjectSDF:
         frac = u - corner
         strides = np.array([shape[1] * shape[2], shape[2], 1])
         index = (corner @ strides)[:, None] + _CORNERS @ strides  # (N, 8)
-        # Per-axis weights (1 - f, f), multiplied out in the corners' (x, y, z) bit order.
-        pairs = np.stack([1.0 - frac, frac], axis=2)  # (N, 3, 2)
-        weight = (pairs[:, 0, :, None, None] * pairs[:, 1, None, :, None]
-                  * pairs[:, 2, None, None, :]).reshape(-1, 8)
+        # Per-axis weights (1 - f, f), multiplied out ((x * y) * z) in the corners' (x, y, z)
+        # bit order, one column at a time (cheaper than broadcasting for a few hundred points).
+        f0, f1, f2 = frac.T
+        g0, g1, g2 = (1.0 - frac).T
+        weight = np.empty((len(frac), 8))
+        for i, xy in enumerate((g0 * g1, g0 * f1, f0 * g1, f0 * f1)):
+            np.multiply(xy, g2, out=weight[:, 2 * i])
+            np.multiply(xy, f2, out=weight[:, 2 * i + 1])
         return (weight[:, None, :] @ np.take(self._interp_table(), index, axis=0))[:, 0]
 
     def query(self, points: np.ndarray, exact_band: bool = True,

@@ -620,7 +620,8 @@ class ContactTask(_ResidualTask):
         # pair of each point that attains it, if within that point's reach.
         least = np.minimum.reduceat(dist, candidates.segment_start)
         hits = np.flatnonzero(dist == least[candidates.segment_id])
-        first = hits[np.r_[True, candidates.segment_id[hits][1:] != candidates.segment_id[hits][:-1]]]
+        hit_segment = candidates.segment_id[hits]
+        first = hits[np.concatenate([[True], hit_segment[1:] != hit_segment[:-1]])]
         first = first[np.take(dist, first) < np.take(self.reach, np.take(point, first))]
         return point[first], dist[first], column[first], grad[first]
 
@@ -648,15 +649,17 @@ class ContactTask(_ResidualTask):
         hand = self.hand
         seg = segment_distances(data, hand.geom_ids, self._seg_axis, self._seg_half, self.contact.points)
         margin = self.margin
-        lower = seg - self._seg_radius[None]
         bound = np.minimum(seg.min(axis=1) + 2.0 * margin, self.reach + margin)
-        point, column = np.nonzero(lower <= bound[:, None])
+        seg -= self._seg_radius[None]  # now the lower bounds
+        point, column = np.nonzero(seg <= bound[:, None])
         # Second pass on the survivors with exact distances.
-        dist, grad = pair_signed_distance(hand.model, data, hand.geom_ids[column], self.contact.points[point])
+        geoms = np.take(hand.geom_ids, column)
+        points = np.take(self.contact.points, point, axis=0)
+        dist, grad = pair_signed_distance(hand.model, data, geoms, points)
         if point.size:
             # np.nonzero lists the pairs point-major: each point's best is a segmented min.
-            starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]])
-            best = np.repeat(np.minimum.reduceat(dist, starts), np.diff(np.r_[starts, point.size]))
+            starts = np.flatnonzero(np.concatenate([[True], point[1:] != point[:-1]]))
+            best = np.repeat(np.minimum.reduceat(dist, starts), np.diff(np.append(starts, point.size)))
             keep = dist <= np.minimum(best + 2.0 * margin, np.take(self.reach, point) + margin)
         else:
             keep = np.zeros(0, dtype=bool)
@@ -664,9 +667,9 @@ class ContactTask(_ResidualTask):
             point=point[keep], column=column[keep],
             reference_pos=data.geom_xpos[hand.geom_ids].copy(),
             reference_mat=data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy())
-        candidates.pairs = GeomPairs(hand.model, hand.geom_ids[candidates.column],
-                                     self.contact.points[candidates.point])
-        new_point = np.r_[True, candidates.point[1:] != candidates.point[:-1]] if keep.any() else np.zeros(0, bool)
+        candidates.pairs = GeomPairs(hand.model, geoms[keep], points[keep])
+        new_point = (np.concatenate([[True], candidates.point[1:] != candidates.point[:-1]])
+                     if keep.any() else np.zeros(0, bool))
         candidates.segment_start = np.flatnonzero(new_point)
         candidates.segment_id = np.cumsum(new_point) - 1
         return candidates, dist[keep], grad[keep]
@@ -999,11 +1002,11 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
     if own.size == 0:
         return None
     counts = np.bincount(hand.sample_geom, minlength=len(hand.geom_ids))
-    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    starts = np.cumsum(counts) - counts
     # Samples are stored geom by geom, so the samples of geom g are starts[g] + range(counts[g]):
     # the concatenated ranges are a running count restarted at every pair.
     repeats = counts[own]
-    first = np.r_[0, np.cumsum(repeats)[:-1]]
+    first = np.cumsum(repeats) - repeats
     sample = np.arange(repeats.sum()) + np.repeat(starts[own] - first, repeats)
     column = np.repeat(other, repeats)
     points = hand.sample_world(data, sample)
