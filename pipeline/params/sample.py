@@ -121,7 +121,7 @@ class SampleParams:
     """A link this close to the object counts as touching it (issue: parts within 5 mm). The
     final check measures hand points every ``dense_point_spacing_m``, which can only
     overestimate a link's distance."""
-    penetration_backoffs: int = 4
+    penetration_backoffs: int = 8
     """A grasp whose finger link ends deeper in the object than the final check allows opens
     the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this many
     times (auto-close measures coarser points than the final check); still too deep: rejected."""
