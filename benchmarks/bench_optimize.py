@@ -7,15 +7,19 @@ Baseline, same run: the same objective (fixed-length residual vector: every cont
 point, every hand sample, the thumb point) solved per grasp by
 ``scipy.optimize.least_squares`` (method 'trf', joint limits as bounds, 2-point finite
 differences), final residuals compared grasp by grasp. Also reported: L_grasp decrease
-vs the unoptimized input, penetration, iterations. Run as
+vs the unoptimized input, penetration, iterations, CPU seconds (the machine is shared:
+grasps per CPU-second move less with the load than grasps per second), the steady rate
+of one warm optimizer (no process start-up) and the start-up cost of two workers, from
+which the time of a 2048-grasp D on 2 cores is estimated. Run as
 ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 import json
+import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -112,11 +116,17 @@ def scipy_baseline(optimizer, qpos0: np.ndarray, max_nfev: int) -> tuple[float, 
     return optimizer.true_objective(), seconds, int(result.nfev), optimizer.penetration_mm()
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (the workers), seconds."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def main() -> None:
     from pipeline.grasps import GraspSet
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
-    from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps
+    from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
     from pipeline.params import OptimizeParams, PrepareParams, SampleParams
     from pipeline.sample import sample_grasps
     from pipeline.tasks import ContactPoints, HandGeometry
@@ -138,19 +148,40 @@ def main() -> None:
         runs = {}
         for workers in (1, 2):
             subset = D if workers == 2 else D.subset(np.arange(min(len(D), 24)))
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), cpu_seconds()
             result = optimize_grasps(obj, contact_map, subset, hand, tmp / f"opt{workers}", params, seed=0,
                                      workers=workers)
-            seconds = time.perf_counter() - start
+            seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
             runs[workers] = result
             rows.append([f"mink + daqp, {workers} worker(s)", len(subset), seconds, len(subset) / seconds,
+                         cpu, len(subset) / cpu, float(np.median(result.scores["residual"])),
                          float(np.median(result.scores["iterations"])),
                          float(np.mean(result.scores["l_grasp"] < result.scores["l_grasp_initial"])),
                          float(result.scores["penetration_mm"].max())])
 
-        # Baseline: the same objective with scipy, on the first grasps of D.
+        # Steady rate of one warm optimizer (what every worker runs after its start-up) and
+        # the start-up of two spawned workers (two one-grasp chunks).
         geometry = HandGeometry.from_hand(hand, params)
-        optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
+        contact = ContactPoints.select(contact_map, params, 0)
+        all_qpos = grasp_qpos(hand, D)
+        warm = GraspOptimizer(geometry, contact, obj.sdf, params)
+        warm.optimize(all_qpos[0])
+        start, cpu = time.perf_counter(), cpu_seconds()
+        warm_results = [warm.optimize(q) for q in all_qpos]
+        warm_seconds, warm_cpu = time.perf_counter() - start, cpu_seconds() - cpu
+        rows.append(["mink + daqp, 1 warm optimizer in this process (no start-up)", len(D), warm_seconds,
+                     len(D) / warm_seconds, warm_cpu, len(D) / warm_cpu,
+                     float(np.median([r.residual for r in warm_results])),
+                     float(np.median([r.iterations for r in warm_results])), "", ""])
+        start = time.perf_counter()
+        optimize_qpos(geometry, contact, obj.sdf, all_qpos[:2], params, workers=2, chunk=1)
+        # Two grasps on two workers: the start-up plus about one grasp's time.
+        startup = time.perf_counter() - start - warm_seconds / len(D)
+        same = (np.array_equal([r.residual for r in warm_results], runs[2].scores["residual"])
+                and np.array_equal([r.penetration_mm for r in warm_results], runs[2].scores["penetration_mm"]))
+
+        # Baseline: the same objective with scipy, on the first grasps of D.
+        optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
         qpos = grasp_qpos(hand, D)[:BASELINE_GRASPS]
         ours = runs[2].scores["residual"][:BASELINE_GRASPS]
         ours_depth = runs[2].scores["penetration_mm"][:BASELINE_GRASPS]
@@ -173,11 +204,12 @@ def main() -> None:
         ours_penalty = np.array([r.residual for r in penalty_runs])
         ours_penalty_depth = np.array([r.penetration_mm for r in penalty_runs])
         rows.append([f"scipy least_squares trf (FD Jacobian), 1 process", len(qpos), seconds,
-                     len(qpos) / seconds, evaluations / len(qpos), "", ""])
+                     len(qpos) / seconds, "", "", "", evaluations / len(qpos), "", ""])
         rows.append([f"mink + daqp, same {len(qpos)} grasps, 1 process", len(qpos), ours_seconds,
-                     len(qpos) / ours_seconds, "", "", ""])
+                     len(qpos) / ours_seconds, "", "", "", "", "", ""])
 
     decreased = runs[2].scores["l_grasp"] < runs[2].scores["l_grasp_initial"]
+    estimate = startup + 2048 / (2 * len(D) / warm_cpu)
     load = os.getloadavg()
     body = f"""
 Load average at the end (1/5/15 min): {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on 2 cores:
@@ -187,9 +219,16 @@ Object `{OBJECT}` (bundled), hand `{HAND}`, intent `use` (the object's spec), D 
 ({APPROACH_POINTS} approach points, {len(D)} grasps, {sample_seconds:.0f} s). Goal: >= 50 grasps/s on 2
 cores for Allegro.
 
-{markdown_table(["solver", "grasps", "seconds", "grasps/s", "median iterations (scipy: evaluations)",
-                 "L_grasp decreased", "max penetration mm"], rows)}
+{markdown_table(["solver", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "grasps per CPU-s",
+                 "median L", "median iterations (scipy: evaluations)", "L_grasp decreased",
+                 "max penetration mm"], rows)}
 
+- Start-up of 2 spawned workers (imports, optimizer, exact mesh query): {startup:.2f} s.
+  Estimate for a 2048-grasp D on 2 cores, each at the warm optimizer's rate per CPU-second:
+  {startup:.1f} + 2048 / (2 x {len(D) / warm_cpu:.1f}) = {estimate:.0f} s, {2048 / estimate:.0f} grasps/s
+  (goal: 50 grasps/s).
+- The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
+  (worker count and chunking change nothing).
 - L_grasp (paper: contact terms only) decreased on {100 * decreased.mean():.1f} % of D (goal >= 95 %).
 - Final residual L on the same {len(qpos)} grasps (scipy: the same objective, joint limits as
   bounds, nothing else):

@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.errors import InputError
 from pipeline.geometry import (
+    GeomPairs,
     distance_jacobian,
     geom_bounding_radius,
     geom_segment_bounds,
@@ -195,6 +196,29 @@ def test_pairwise_equals_dense(shapes):
     d_pair, g_pair = pair_signed_distance(model, data, geoms[column], points)
     assert np.allclose(d_pair, dist[np.arange(300), column])
     assert np.allclose(g_pair, grad[np.arange(300), column])
+
+
+def test_fixed_pair_list_follows_the_geoms_and_keeps_the_callers_order(shapes):
+    """GeomPairs (pairs grouped by type once, evaluated at many configurations) gives,
+    in the caller's order, the dense distances of each pair's geom at every pose."""
+    model, data = shapes
+    geoms = np.array([model.geom(n).id for n in EXACT + ["ellipsoid"]])
+    rng = np.random.default_rng(11)
+    points = rng.uniform(-0.15, 0.15, size=(400, 3))
+    column = rng.integers(0, len(geoms), 400)  # all types, interleaved
+    pairs = GeomPairs(model, geoms[column], points)
+    moved = mujoco.MjData(model)
+    for qpos in ([0.3, 0.01], [-0.7, 0.04]):
+        moved.qpos[:] = qpos
+        mujoco.mj_kinematics(model, moved)
+        dist, grad = geom_signed_distance(model, moved, geoms, points)
+        d_pair, g_pair = pairs.evaluate(moved)
+        assert np.allclose(d_pair, dist[np.arange(400), column], rtol=0, atol=1e-12)
+        assert np.allclose(g_pair, grad[np.arange(400), column], rtol=0, atol=1e-12)
+    one_type = GeomPairs(model, np.full(5, geoms[0]), points[:5])
+    assert np.allclose(one_type.evaluate(moved)[0], dist[:5, 0], rtol=0, atol=1e-12)
+    empty = GeomPairs(model, np.zeros(0, dtype=int), np.zeros((0, 3)))
+    assert empty.evaluate(moved)[0].shape == (0,) and empty.evaluate(moved)[1].shape == (0, 3)
 
 
 def test_bounding_radius_contains_every_geom(shapes):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ContactMapError
+from pipeline.geometry import nearest_part
 from pipeline.hands import load_hand
 from pipeline.optimize import palm_pose_facing
 from pipeline.params.optimize import OptimizeParams
@@ -305,3 +306,70 @@ def test_attraction_tolerance_band_is_satisfied_contact():
         checked_band += int(in_band.sum())
         checked_out += int(out.sum())
     assert checked_band > 5 and checked_out > 5, (checked_band, checked_out)
+
+
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
+    """The culled nearest-part search equals the dense one (every part against every
+    point, first part on ties) for the points within reach, lists no other point, and
+    gives the same answer at a configuration whatever was evaluated before (candidate
+    refreshes, reuse, two cached candidate sets)."""
+    hand = load_hand(hand_name)
+    params = OptimizeParams()
+    rng, geometry, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 7)
+    contact = ContactPoints.select(sphere_contact_map(2048, np.random.default_rng(8)), params, 0)
+
+    def dense_nearest(q):
+        data = mujoco.MjData(hand.model)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(hand.model, data)
+        dist, column, grad, _ = nearest_part(hand.model, data, geometry.geom_ids, contact.points)
+        reach = np.where(contact.attractive, geometry.attract_distance_m, params.repulse_distance_m)
+        index = np.flatnonzero(dist < reach)
+        return index, dist[index], column[index], grad[index]
+
+    # A walk of small and large moves (some within the candidate margin, some beyond it),
+    # then back to its start: the answer at every point must match the dense search.
+    path = [qpos]
+    for scale in (0.002, 0.002, 0.015, 0.001, 0.02, 0.002):
+        q = path[-1].copy()
+        mujoco.mj_integratePos(hand.model, q, scale * rng.normal(size=hand.model.nv), 1.0)
+        path.append(q)
+    path += [path[2], path[0]]
+    task = ContactTask(geometry, kinematics, contact, params)
+    answers = []
+    for q in path:
+        configuration.update(q)
+        got = task.nearest(configuration.data)
+        want = dense_nearest(q)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)
+        answers.append(got)
+    assert min(len(a[0]) for a in answers) > 0  # every configuration had points in reach
+    for first, again in ((answers[2], answers[-2]), (answers[0], answers[-1])):
+        for a, b in zip(first, again):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_thumb_query_shared_with_the_penetration_task_gives_the_same_state(grid_sphere):
+    """The thumb term rides on the penetration task's object query when they share the
+    kinematics; its residual and Jacobian equal those of a thumb task on its own."""
+    hand = load_hand("allegro")
+    params = OptimizeParams()
+    _, geometry, kinematics, configuration, _, sdf = setup(hand, params, 0.004, 9, grid_sphere)
+    thumb_point = configuration.data.site_xpos[hand.thumb_site_id]
+    # Put the thumb point 1 mm off the surface so that the term is active.
+    shift = (RADIUS + 0.001) * thumb_point / np.linalg.norm(thumb_point) - thumb_point
+    qpos = configuration.q.copy()
+    qpos[hand.palm_qpos_adr:hand.palm_qpos_adr + 3] += shift
+    configuration.update(qpos)
+    shared = ThumbContactTask(geometry, kinematics, sdf, params)
+    PenetrationTask(geometry, kinematics, sdf, params)
+    alone = ThumbContactTask(geometry, Kinematics(hand.model, geometry.geom_body[:0].tolist()
+                                                  + [hand.model.site_bodyid[hand.thumb_site_id]]),
+                             sdf, params)
+    assert PenetrationTask.SHARED_KEY in kinematics.shared
+    a, b = shared.state(configuration, jacobian=True), alone.state(configuration, jacobian=True)
+    assert a["error"].size == 1
+    np.testing.assert_array_equal(a["error"], b["error"])
+    np.testing.assert_array_equal(a["jacobian"], b["jacobian"])
