@@ -88,11 +88,13 @@ def energy_rates(obj, hand) -> dict[str, float]:
 
 
 def stage_run(obj, hand, out: Path) -> dict:
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     grasps = sample_grasps(obj, hand, out, SampleParams(), seed=0)
     seconds = time.perf_counter() - start
     summary = json.loads((out / "sample.json").read_text())
-    summary.update({"wall_s": seconds, "grasps_per_s": len(grasps) / seconds,
+    # CPU seconds of this process: less inflated than wall time when others share the cores.
+    summary.update({"wall_s": seconds, "cpu_s": time.process_time() - cpu_start,
+                    "grasps_per_s": len(grasps) / seconds,
                     "max_penetration_mm": float(grasps.scores["penetration_mm"].max())})
     return summary
 
@@ -126,16 +128,19 @@ def main() -> None:
                               r["batched_per_s"] / r["baseline_per_s"], r["legality_per_s"],
                               r["max_difference"], r["compared"]])
             s = stage_run(obj, hand, root / f"sample_{name}")
-            stage_rows.append([name, s["grasps"], s["wall_s"], s["grasps_per_s"],
-                               s["energy_evaluations"] / s["wall_s"], s["seeds"], s["rounds"],
+            stage_rows.append([name, s["grasps"], s["wall_s"], s["cpu_s"], s["grasps_per_s"],
+                               s["energy_evaluations"] / s["wall_s"], s["seeds"], s["candidates"],
+                               s["rounds"],
                                s["rejected_penetration"], s["rejected_self_collision"],
                                s["rejected_few_contacts"], s["max_penetration_mm"], s["coverage"]])
-            print(name, s["grasps"], f"{s['wall_s']:.1f} s", flush=True)
+            print(name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)", flush=True)
         body = (
             load_line(start_load) + f"Object: bundled `{OBJECT}`; default `SampleParams` (first round "
             f"{SampleParams().n_approach_points} approach points x 4 rolls x 4 distances, "
-            f"{SampleParams().n_steps} annealing steps per chain, top-up rounds until |D| >= "
-            f"{SampleParams().min_grasps}). Goal: D of 2048 grasps in under 10 s per object and hand.\n\n"
+            f"{SampleParams().n_steps} annealing steps per chain, each chain lists its best "
+            f"{SampleParams().keep_per_seed} + {SampleParams().spare_per_seed} spare unique states, "
+            f"top-up rounds until |D| >= {SampleParams().min_grasps}). Goal: D of 2048 grasps in "
+            "under 10 s per object and hand.\n\n"
             "## Contact-energy evaluations per second\n\n"
             f"Batched: {CONFIGS} configurations in one call (forward kinematics + energy). Baseline: "
             f"one configuration at a time, `mj_kinematics` + `ObjectSDF.query` ({BASELINE_CONFIGS} "
@@ -145,8 +150,13 @@ def main() -> None:
             + markdown_table(["hand", "batched evals/s", "baseline evals/s", "speed-up",
                               "legality checks/s", "max |diff|", "compared"], rate_rows)
             + "\n\n## Whole stage (default parameters)\n\n"
-            "`evals/s` counts every contact-energy evaluation of the run over its wall time.\n\n"
-            + markdown_table(["hand", "|D|", "wall s", "grasps/s", "evals/s", "seeds", "rounds",
+            "`evals/s` counts every contact-energy evaluation of the run over its wall time; "
+            "`CPU s` is the process's CPU time (numpy may use both cores; other engineers' jobs "
+            "inflate wall time more than CPU time). `candidates`: listed states that went through "
+            "the checks (a palm found too deep before auto-close counts as a penetration "
+            "rejection).\n\n"
+            + markdown_table(["hand", "|D|", "wall s", "CPU s", "grasps/s", "evals/s", "seeds",
+                              "candidates", "rounds",
                               "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
                               "max penetration mm", "coverage 5 cm"], stage_rows)
         )
@@ -158,13 +168,16 @@ def main() -> None:
                 sweep_obj = obj if name == OBJECT else prepare(name, root)
                 for hand_name in hands:
                     s = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}")
-                    rows.append([name, hand_name, s["grasps"], s["wall_s"], s["rounds"],
+                    rows.append([name, hand_name, s["grasps"], s["wall_s"], s["cpu_s"], s["seeds"],
+                                 s["rounds"], s["rejected_penetration"], s["rejected_few_contacts"],
                                  s["max_penetration_mm"], s["coverage"]])
-                    print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s", flush=True)
+                    print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
+                          flush=True)
             body = (load_line(start_load) + "Every bundled object x hand, default `SampleParams`, seed 0. The stage rejects "
                     "grasps deeper than 2 mm (minus a 0.8 mm margin for the sampling error of the check), self-colliding, or touching "
-                    "with fewer than 3 links.\n\n"
-                    + markdown_table(["object", "hand", "|D|", "wall s", "rounds",
+                    "the object (within 5 mm) with fewer than 3 links.\n\n"
+                    + markdown_table(["object", "hand", "|D|", "wall s", "CPU s", "seeds", "rounds",
+                                      "rej. penetration", "rej. < 3 contacts",
                                       "max penetration mm", "coverage 5 cm"], rows))
             print(write_report("sample_sweep", "Sample: every bundled object and hand", body))
 

@@ -9,7 +9,11 @@ pass (:class:`HandKinematics`, checked against MuJoCo in the tests) and one sign
 query per annealing step for the whole batch. The best ``keep_per_seed`` unique states of each
 chain are auto-closed (GraspIt!'s autoGrasp: every closing DOF moves until a link it drives
 touches the object) and checked: grasps that penetrate the object by more than
-``max_penetration_m``, collide with themselves or leave the joint limits are rejected.
+``max_penetration_m``, collide with themselves, leave the joint limits or touch the object
+with fewer than ``min_contact_parts`` links are rejected. Each chain also lists
+``spare_per_seed`` next-best states: a state whose palm is already too deep is dropped before
+auto-close, and a chain that lost grasps to the checks tries its next states while the round
+is short, so fewer seeds reach the target; a chain still gives at most ``keep_per_seed``.
 
 Everything random comes from one ``np.random.default_rng(seed)``, consumed in a fixed order,
 so the same inputs and seed give bitwise the same D.
@@ -1128,7 +1132,12 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
     The best ``keep_per_seed`` states of every chain are auto-closed and checked first. While
     the round holds fewer than ``wanted`` grasps, chains that lost some to the checks try
     their next-best listed states (``spare_per_seed`` of them, best first), so that each chain
-    still gives at most ``keep_per_seed`` grasps: cheaper than annealing new seeds.
+    still gives at most ``keep_per_seed`` grasps: cheaper than annealing new seeds. A state
+    whose palm is already too deep (:meth:`GraspSampler.fixed_bodies_too_deep`) is passed
+    over before auto-close and counts as a penetration rejection.
+
+    Args:
+        wanted: grasps the round should reach, if it can (None: the first pass only).
     """
     params = sampler.params
     points, normals = sample_surface(sampler.obj.mesh, n_points, rng)
