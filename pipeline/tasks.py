@@ -30,7 +30,6 @@ from typing import Any, Protocol
 import mink
 import mujoco
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline.errors import ContactMapError, HandCardError, name_list
 from pipeline.geometry import (
@@ -40,8 +39,8 @@ from pipeline.geometry import (
     ELLIPSOID,
     SPHERE,
     GeomPairs,
-    clip_values,
     check_primitive_geoms,
+    clip_values,
     geom_bounding_radius,
     geom_segment_bounds,
     pair_signed_distance,
