@@ -8,7 +8,8 @@ attractive), the demonstration is perturbed and optimized (``pipeline.recovery``
 Success: palm within 5 mm and 5 deg of the demonstration, joint RMS error below 0.1 rad.
 
 Start sizes (``PERTURBATIONS``): the issue's (palm up to 2 cm and 20 deg, joint noise
-0.1 rad), half and a quarter of it (the basin of convergence), joint noise alone (does
+0.1 rad), the same followed by basin hopping (more search: does a lower L lead back to the
+demonstration?), half and a quarter of it (the basin of convergence), joint noise alone (does
 the map pin the palm down?) and the demonstration itself (is the demonstration the
 objective's optimum?). Every trial runs once per objective variant of ``VARIANTS`` on the
 same starts. Each failure is classed as stuck (never left the start), a local minimum (L
@@ -46,13 +47,16 @@ VARIANTS = {
 }
 """Objective variants run on the same trials (OptimizeParams overrides)."""
 ISSUE = Perturbation()
+HOPS = 16
 PERTURBATIONS = {
-    "issue: 2 cm, 20 deg, 0.1 rad": ISSUE,
-    "half: 1 cm, 10 deg, 0.05 rad": ISSUE.scaled(0.5, 0.5, 0.5),
-    "quarter: 5 mm, 5 deg, 0.025 rad": ISSUE.scaled(0.25, 0.25, 0.25),
-    "joints only: 0.1 rad": ISSUE.scaled(0.0, 0.0, 1.0),
-    "from the demo": ISSUE.scaled(0.0, 0.0, 0.0),
+    "issue: 2 cm, 20 deg, 0.1 rad": (ISSUE, 0),
+    f"issue, then {HOPS} basin hops": (ISSUE, HOPS),
+    "half: 1 cm, 10 deg, 0.05 rad": (ISSUE.scaled(0.5, 0.5, 0.5), 0),
+    "quarter: 5 mm, 5 deg, 0.025 rad": (ISSUE.scaled(0.25, 0.25, 0.25), 0),
+    "joints only: 0.1 rad": (ISSUE.scaled(0.0, 0.0, 1.0), 0),
+    "from the demo": (ISSUE.scaled(0.0, 0.0, 0.0), 0),
 }
+"""Start sizes: (perturbation, basin hops after the first optimization)."""
 CRITERION = RecoveryCriterion()
 
 _CACHE: dict = {}
@@ -67,7 +71,7 @@ def trial(task: tuple) -> TrialResult:
     from pipeline.recovery import demo_contact_map, run_trial
     from pipeline.tasks import ContactPoints, HandGeometry
 
-    hand_name, prepare_dir, demo, start, variant = task
+    hand_name, prepare_dir, demo, start, variant, hops = task
     if (hand_name, variant) not in _CACHE:
         hand = load_hand(hand_name)
         params = dataclasses.replace(OptimizeParams(), **VARIANTS[variant])
@@ -76,7 +80,7 @@ def trial(task: tuple) -> TrialResult:
     hand, obj, params, geometry = _CACHE[hand_name, variant]
     contact_map = demo_contact_map(obj, hand, demo)
     optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
-    return run_trial(optimizer, hand, demo, start)
+    return run_trial(optimizer, hand, demo, start, hops=hops, rng=np.random.default_rng(1))
 
 
 def main() -> None:
@@ -99,13 +103,13 @@ def main() -> None:
             sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_rounds=1)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
             demos = thumb_touching_demos(obj, hand, grasp_qpos(hand, D), TRIALS)
-            for kind, perturbation in PERTURBATIONS.items():
+            for kind, (perturbation, hops) in PERTURBATIONS.items():
                 rng = np.random.default_rng(0)
                 count = TRUTH_STARTS if kind == "from the demo" else len(demos)
                 for demo in demos[:count]:
                     start = perturb(hand, demo, rng, perturbation)
                     for variant in VARIANTS:
-                        tasks.append((hand_name, str(tmp / "prepare"), demo, start, variant))
+                        tasks.append((hand_name, str(tmp / "prepare"), demo, start, variant, hops))
                         kinds.append((hand_name, kind, variant))
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
@@ -130,7 +134,9 @@ thumb point nearest the surface are the demonstrations. Success: palm within
 (goal: >= 90 % at the issue's start size). Failures: *stuck* = the optimizer never left the
 start, *local min* = it ended with L above ten times L at the demonstration, *other optimum* =
 it ended with L as low as the demonstration's but elsewhere (the map does not determine the
-pose to within the criterion). Total {time.perf_counter() - started:.0f} s with {WORKERS} workers.
+pose to within the criterion). Basin hops: the best grasp so far is kicked by half the issue's
+perturbation and optimized again, keeping a lower L ({HOPS} times; the demonstration never
+enters the search). Total {time.perf_counter() - started:.0f} s with {WORKERS} workers.
 
 {markdown_table(["hand", "objective", "start", "trials", "success", "stuck", "local min", "other optimum",
                  "median palm error mm", "median angle deg", "median joint RMS rad", "median iterations"], rows)}

@@ -146,11 +146,25 @@ def thumb_touching_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> n
     return np.asarray(qpos)[order[:count]]
 
 
-def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray) -> TrialResult:
+def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,
+              kick: Perturbation = Perturbation().scaled(0.5, 0.5, 0.5),
+              rng: np.random.Generator | None = None) -> TrialResult:
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
-    demonstration's contact map) and compares the result with ``demo`` (both (nq,))."""
+    demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
+
+    With ``hops`` > 0 the search goes on by basin hopping: the best grasp so far is kicked
+    by ``kick`` (drawn with ``rng``) and optimized again, ``hops`` times, keeping a result
+    of lower L within the 2 mm penetration bound. The demonstration never enters the
+    search, so a hop that ends far from it with an L as low as its own shows that the map
+    does not determine the pose, whatever the solver.
+    """
     demo_residual, _ = optimizer.evaluate(demo)
     result = optimizer.optimize(start)
+    rng = rng if rng is not None else np.random.default_rng(0)
+    for _ in range(hops):
+        hop = optimizer.optimize(perturb(hand, result.qpos, rng, kick))
+        if hop.residual < result.residual and hop.penetration_mm <= 1e3 * optimizer.params.max_penetration_m:
+            result = hop
     moved = pose_error(hand, result.qpos, optimizer.clip_to_limits(start))
     return TrialResult(*pose_error(hand, result.qpos, demo), residual=float(result.residual),
                        demo_residual=float(demo_residual), iterations=int(result.iterations),
