@@ -17,13 +17,11 @@ which the time of a 2048-grasp D on 2 cores is estimated. Run as
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import resource
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import mujoco
 import numpy as np
@@ -35,28 +33,10 @@ OBJECT = "mug"
 HAND = "allegro"
 APPROACH_POINTS = 6
 """Sampler seeds of this benchmark's D: 6 points x 4 rolls x 4 distances x 2 kept."""
+DAMPING_SWEEP = (25.0, 3.0, 1.0, 0.3)
+"""Initial LM damping values compared on the same D (25: the authors', the default)."""
 BASELINE_GRASPS = 6
 """Grasps solved by the scipy baseline (it is slow: one objective call per FD column)."""
-
-
-def spec_contact_map(obj, spec_path: Path, n: int = 2048, seed: int = 0, tau_t: float = 0.3):
-    """The spec format's regions on n surface samples (box, sphere, halfspace; max value)."""
-    import trimesh
-
-    spec = json.loads(spec_path.read_text())
-    points, faces = trimesh.sample.sample_surface(obj.mesh, n, seed=seed)
-    values = np.zeros(n)
-    for region in spec["regions"]:
-        if region["shape"] == "box":
-            inside = np.all((points >= region["min"]) & (points <= region["max"]), axis=1)
-        elif region["shape"] == "sphere":
-            inside = np.linalg.norm(points - region["center"], axis=1) <= region["radius"]
-        else:
-            inside = (points - region["point"]) @ np.asarray(region["normal"]) >= 0
-        values = np.where(inside, np.maximum(values, region.get("value", 1.0)), values)
-    return SimpleNamespace(points=points, normals=obj.mesh.face_normals[faces],
-                           labels=np.where(values >= tau_t, 1, -1).astype(np.int8),
-                           intent=spec["intent"], source=str(spec_path))
 
 
 class FixedResidual:
@@ -127,7 +107,8 @@ def main() -> None:
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
-    from pipeline.params import OptimizeParams, PrepareParams, SampleParams
+    from pipeline.contact import build_contact_map
+    from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
     from pipeline.sample import sample_grasps
     from pipeline.tasks import ContactPoints, HandGeometry
 
@@ -142,7 +123,8 @@ def main() -> None:
                                             max_rounds=1)
         D = sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0)
         sample_seconds = time.perf_counter() - started
-        contact_map = spec_contact_map(obj, ROOT / "objects" / OBJECT / "use.json")
+        contact_map = build_contact_map(obj, "use", tmp / "contact", ContactParams(), seed=0,
+                                        spec=ROOT / "objects" / OBJECT / "use.json")
 
         rows = []
         runs = {}
@@ -203,6 +185,19 @@ def main() -> None:
         penalty_runs = [penalty_optimizer.optimize(q) for q in qpos]
         ours_penalty = np.array([r.residual for r in penalty_runs])
         ours_penalty_depth = np.array([r.penetration_mm for r in penalty_runs])
+        # The authors' LM damping (25) is in their objective's units; ours weights and
+        # normalizes L differently, so the initial damping is measured here, same D.
+        damping_rows = []
+        for damping in DAMPING_SWEEP:
+            swept = dataclasses.replace(params, lm_damping=damping)
+            sweeper = GraspOptimizer(geometry, contact, obj.sdf, swept)
+            start_cpu = cpu_seconds()
+            swept_runs = [sweeper.optimize(q) for q in all_qpos]
+            swept_cpu = cpu_seconds() - start_cpu
+            values = np.array([r.residual for r in swept_runs])
+            damping_rows.append([damping, len(all_qpos) / swept_cpu, float(np.median(values)), float(values.mean()),
+                                 float(np.median([r.iterations for r in swept_runs])),
+                                 float(max(r.penetration_mm for r in swept_runs))])
         rows.append([f"scipy least_squares trf (FD Jacobian), 1 process", len(qpos), seconds,
                      len(qpos) / seconds, "", "", "", evaluations / len(qpos), "", ""])
         rows.append([f"mink + daqp, same {len(qpos)} grasps, 1 process", len(qpos), ours_seconds,
@@ -245,6 +240,14 @@ cores for Allegro.
   attraction pulls parts several millimetres into the object, which is what scipy's
   lower L is made of.
 - QP solvers: only daqp is installed for qpsolvers here, so no other backend was measured.
+
+## Initial LM damping, same D (one warm optimizer each)
+
+{markdown_table(["initial damping", "grasps per CPU-s", "median L", "mean L", "median iterations",
+                 "max penetration mm"], damping_rows)}
+
+The stage keeps the authors' 25 (`OptimizeParams.lm_damping`); the damping adapts per grasp
+after the first step, so the initial value mostly decides how far the first steps go.
 """
     path = write_report("optimize", "optimize: throughput and residuals vs scipy least_squares", body)
     print(path.read_text())
