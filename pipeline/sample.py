@@ -1093,6 +1093,16 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
     limit = params.max_penetration_m - params.check_margin_m
     direction = np.sign(sampler.closing_dofs)
     drivable = sampler.body_backoff_dofs.any(axis=1)
+    opened = np.zeros(dofs.shape, dtype=bool)  # DOFs a back-off opened, per grasp
+
+    def open_and_check(rows: np.ndarray, opening: np.ndarray) -> None:
+        dofs[rows] = np.clip(dofs[rows] - params.penetration_backoff_rad * direction * opening,
+                             sampler.dof_lower, sampler.dof_upper)
+        self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
+            hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
+        xpos_r, xmat_r = sampler.kin.forward(palm_pos[rows], palm_mat[rows], hand.joints_from_dofs(dofs[rows]))
+        clearance[rows] = sampler.body_clearance(xpos_r, xmat_r, sampler.dense)
+
     for _ in range(params.penetration_backoffs):
         deep = (clearance < -limit) | (object_depth > limit)  # (M, bodies)
         fixable = deep.any(axis=1) & ~(deep & ~drivable).any(axis=1) & ~self_hit
@@ -1100,12 +1110,14 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
         if rows.size == 0:
             break
         opening = (deep[rows].astype(int) @ sampler.body_backoff_dofs) > 0  # (R, K)
-        dofs[rows] = np.clip(dofs[rows] - params.penetration_backoff_rad * direction * opening,
-                             sampler.dof_lower, sampler.dof_upper)
-        self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
-            hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
-        xpos_r, xmat_r = sampler.kin.forward(palm_pos[rows], palm_mat[rows], hand.joints_from_dofs(dofs[rows]))
-        clearance[rows] = sampler.body_clearance(xpos_r, xmat_r, sampler.dense)
+        opened[rows] |= opening
+        open_and_check(rows, opening)
+    # A back-off stops at the first state the sampled check passes, where the unsampled parts
+    # are likelier than elsewhere to be just over the bound: one more step opens those DOFs
+    # further (the full check runs again).
+    rows = np.flatnonzero(opened.any(axis=1) & ~self_hit)
+    if rows.size:
+        open_and_check(rows, opened[rows])
 
     joints = hand.joints_from_dofs(dofs)
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
