@@ -124,7 +124,8 @@ class SampleParams:
     penetration_backoffs: int = 8
     """A grasp whose finger link ends deeper in the object than the final check allows opens
     the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this many
-    times (auto-close measures coarser points than the final check); still too deep: rejected."""
+    times (auto-close measures coarser points than the final check), then once more (the first
+    passing state sits just inside the sampled bound); still too deep: rejected."""
     penetration_backoff_rad: float = 0.03
     """Opening step of one penetration back-off, radians (metres for slides)."""
     self_collision_retries: int = 4
