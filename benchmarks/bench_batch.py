@@ -3,7 +3,7 @@
 1. End to end: object x hand x intent items at the full default sizes (D of >= 2048 grasps, all
    optimized, top 10 shaken) with CoACD already cached, and the split over the stages, read from
    the stage manifests.
-2. Scaling: one small batch (tests/fixtures/small_run.toml sizes) run from scratch with the local
+2. Scaling (its own report, ``batch_scaling.md``): one small batch (tests/fixtures/small_run.toml sizes) run from scratch with the local
    executor at 1 and 2 jobs and with Ray at 2, as speedup ratios against 1 local job measured in
    this same run; peak resident memory per worker.
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -121,17 +122,22 @@ def main() -> None:
     parser.add_argument("--skip-end-to-end", action="store_true")
     args = parser.parse_args()
 
-    sections = []
+    # Two reports, so that either part can be re-run alone (e.g. the scaling on a quiet machine).
     if not args.skip_end_to_end:
-        sections.append("## End to end per item, full default sizes\n\n"
-                        f"optimize with {args.workers} worker processes; stage times from the manifests.\n\n"
-                        + end_to_end(args.objects, args.hands, args.intents, args.workers))
-    sections.append(
+        path = write_report("batch", "Batch: end to end per item", (
+            "## End to end per item, full default sizes\n\n"
+            f"optimize with {args.workers} worker processes; stage times from the manifests.\n\n"
+            + end_to_end(args.objects, args.hands, args.intents, args.workers)))
+        print(path.read_text())
+    load_before = os.getloadavg()
+    table = scaling(args.scaling_objects, ["barrett", "allegro"], ["use"])
+    path = write_report("batch_scaling", "Batch: scaling over executors", (
         "## Scaling: the same small batch from scratch\n\n"
         f"objects {', '.join(args.scaling_objects)} x hands barrett, allegro x intent use, sizes of "
-        "tests/fixtures/small_run.toml; speedup against 1 local job in this run.\n\n"
-        + scaling(args.scaling_objects, ["barrett", "allegro"], ["use"]))
-    path = write_report("batch", "Batch: end to end and scaling", "\n\n".join(sections))
+        "tests/fixtures/small_run.toml; speedup against 1 local job in this run. "
+        f"Load average (1 min) before the first run: {load_before[0]:.1f}, at the end: "
+        f"{os.getloadavg()[0]:.1f} (2 cores; other work on the machine lowers every speedup).\n\n"
+        + table))
     print(path.read_text())
 
 
