@@ -49,8 +49,6 @@ from pipeline.geometry import (
 from pipeline.params.optimize import OptimizeParams
 
 
-
-
 class SignedDistanceField(Protocol):
     def signed_distance(self, points: np.ndarray) -> np.ndarray: ...
     def gradient(self, points: np.ndarray) -> np.ndarray: ...
