@@ -103,7 +103,6 @@ def cpu_seconds() -> float:
 
 
 def main() -> None:
-    from pipeline.grasps import GraspSet
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
