@@ -21,6 +21,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from pipeline import kernels
 from pipeline.errors import InputError, name_list
 
 SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -132,10 +133,12 @@ def pair_signed_distance(
 class GeomPairs:
     """P fixed (world point, primitive geom) pairs, evaluated at many configurations.
 
-    The pairs are grouped by geom type once, here, so that every evaluation handles each
-    type on one contiguous block (no per-call masks or scatters) with the pairwise form of
-    that type's distance. The values are those of :func:`geom_signed_distance` for the
-    same point and geom (the same arithmetic, term by term).
+    With numba (:mod:`pipeline.kernels`) every evaluation is one compiled loop over the
+    pairs. Without it the pairs are grouped by geom type once, here, so that every
+    evaluation handles each type on one contiguous block (no per-call masks or scatters)
+    with the pairwise form of that type's distance. The values are those of
+    :func:`geom_signed_distance` for the same point and geom (the same arithmetic, term by
+    term; the compiled loop sums the rotations in another order, ~1e-16 apart).
 
     Args:
         model: the MuJoCo model.
@@ -147,8 +150,14 @@ class GeomPairs:
         geom_ids = np.asarray(geom_ids, dtype=int).reshape(-1)
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         types = np.take(model.geom_type, geom_ids)
-        present = np.flatnonzero(np.bincount(types, minlength=_MAX_TYPE + 1))
         self.size = len(geom_ids)
+        if kernels.AVAILABLE:
+            # One compiled loop over the pairs in the caller's order: no grouping needed.
+            self._compiled = (geom_ids, types.astype(np.int64), np.take(model.geom_size, geom_ids, axis=0),
+                              np.ascontiguousarray(points))
+            return
+        self._compiled = None
+        present = np.flatnonzero(np.bincount(types, minlength=_MAX_TYPE + 1))
         self._unsort = None
         if len(present) > 1:
             # Rows grouped by type, in the caller's order inside each group; ``_unsort``
@@ -167,10 +176,20 @@ class GeomPairs:
         self._blocks = [(_PAIR_SDF[int(t)], slice(int(lo), int(hi)), sizes[lo:hi])
                         for t, lo, hi in zip(present, bounds[:-1], bounds[1:])]
 
+    def evaluate_values(self, data: mujoco.MjData) -> np.ndarray:
+        """(P, 4): distance and gradient of every pair side by side (see :meth:`evaluate`)."""
+        if self._compiled is not None:
+            return kernels.pair_distances(data.geom_xpos, data.geom_xmat, *self._compiled)
+        dist, grad = self.evaluate(data)
+        return np.column_stack([dist, grad])
+
     def evaluate(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """(dist (P,), grad (P, 3)) at the geom poses in ``data`` (kinematics up to date)."""
         if self.size == 0:
             return np.zeros(0), np.zeros((0, 3))
+        if self._compiled is not None:
+            values = kernels.pair_distances(data.geom_xpos, data.geom_xmat, *self._compiled)
+            return values[:, 0], values[:, 1:]
         # np.take: a row gather several times faster than fancy indexing here.
         rot = np.take(data.geom_xmat, self._geoms, axis=0).reshape(-1, 3, 3)
         local = np.einsum("pji,pj->pi", rot, self._points - np.take(data.geom_xpos, self._geoms, axis=0))

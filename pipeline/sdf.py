@@ -24,6 +24,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from pipeline import kernels
 from pipeline.errors import StageError
 from pipeline.io import load_npz, save_npz
 
@@ -162,6 +163,11 @@ class MeshDistance:
         else:
             valid = cand >= 0
             cand = np.where(valid, cand, 0)
+        if kernels.AVAILABLE:
+            # The same Ericson regions and pseudo-normal sign, one compiled loop per point.
+            return kernels.nearest_triangles(p, np.ascontiguousarray(cand) if valid is None
+                                             else np.where(valid, cand, -1),
+                                             self.vertices, self.faces, self._feature_normals)
         tri = np.take(self.vertices, np.take(self.faces, cand, axis=0), axis=0)  # (N,k,3,3)
         cp, feat = closest_point_on_triangles(p[:, None, :], tri[..., 0, :], tri[..., 1, :], tri[..., 2, :])
         d2 = ((p[:, None, :] - cp) ** 2).sum(-1)
@@ -300,6 +306,9 @@ class ObjectSDF:
 
     def in_grid(self, points: np.ndarray) -> np.ndarray:
         """(N,) True where a point lies inside the grid (interpolated), False where exact."""
+        if kernels.AVAILABLE:
+            return kernels.in_grid(np.array(self.values.shape), np.asarray(self.origin, dtype=np.float64),
+                                   float(self.spacing), np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3))
         u = (np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin) / self.spacing
         return np.all((u >= 0) & (u <= np.array(self.values.shape) - 1), axis=1)
 
@@ -311,6 +320,9 @@ class ObjectSDF:
         without its per-call overhead (the optimizer queries a few hundred points at a time).
         """
         shape = np.array(self.values.shape)
+        if kernels.AVAILABLE:
+            return kernels.trilinear(self._interp_table(), shape, np.asarray(self.origin, dtype=np.float64),
+                                     float(self.spacing), np.ascontiguousarray(points, dtype=np.float64))
         u = _clip((points - self.origin) / self.spacing, 0.0, shape - 1)
         corner = np.minimum(u.astype(np.int64), shape - 2)
         frac = u - corner
@@ -339,6 +351,8 @@ class ObjectSDF:
             all_in_grid: the caller has checked :meth:`in_grid` for every point (skips it).
         """
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if kernels.AVAILABLE:
+            return self._query_compiled(points, exact_band)
         dist = np.full(len(points), np.inf)
         grad = np.empty((len(points), 3))
         inside = np.ones(len(points), dtype=bool) if all_in_grid else self.in_grid(points)
@@ -362,6 +376,25 @@ class ObjectSDF:
         ask = ~inside
         if exact_band and self.exact_band_cells > 0:
             ask |= np.abs(dist) < self.exact_band_cells * self.spacing
+        if ask.any():
+            d, _, direction = self.exact.query(points[ask])
+            dist[ask] = d
+            grad[ask] = direction
+        return dist, grad
+
+    def _query_compiled(self, points: np.ndarray, exact_band: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`query` with the grid part in one compiled pass (same answers)."""
+        band = self.exact_band_cells * self.spacing if exact_band and self.exact_band_cells > 0 else -1.0
+        values, flags = kernels.grid_query(self._interp_table(), np.array(self.values.shape),
+                                           np.asarray(self.origin, dtype=np.float64), float(self.spacing),
+                                           points, band)
+        dist, grad = values[:, 0], values[:, 1:]
+        if not flags.any():
+            return dist, grad
+        ask = (flags & (kernels.OUTSIDE | kernels.IN_BAND)) != 0
+        flat = ((flags & kernels.FLAT) != 0) & ~ask  # a gradient-free node (a medial plane)
+        if flat.any():
+            grad[flat] = self.exact.query(points[flat])[2]
         if ask.any():
             d, _, direction = self.exact.query(points[ask])
             dist[ask] = d

@@ -31,6 +31,7 @@ import mink
 import mujoco
 import numpy as np
 
+from pipeline import kernels
 from pipeline.errors import ContactMapError, HandCardError, name_list
 from pipeline.geometry import (
     BOX,
@@ -333,6 +334,10 @@ class Kinematics:
             (N, nv) rows.
         """
         bodies = np.asarray(bodies, dtype=int)
+        if kernels.AVAILABLE:
+            return kernels.projected_rows(self._jac_pos, self._jac_rot, self._row_of_body, data.xpos, bodies,
+                                          np.ascontiguousarray(points, dtype=float),
+                                          np.ascontiguousarray(directions, dtype=float))
         rows = np.take(self._row_of_body, bodies)
         lever = points - np.take(data.xpos, bodies, axis=0)
         return (np.einsum("ni,nij->nj", directions, np.take(self._jac_pos, rows, axis=0))
@@ -577,6 +582,10 @@ class ContactTask(_ResidualTask):
         self.reach = np.where(contact.attractive, hand.attract_distance_m, params.repulse_distance_m)
         self.margin = params.candidate_margin_m
         self._seg_axis, self._seg_half, self._seg_radius = geom_segment_bounds(hand.model, hand.geom_ids)
+        self._geom_types = hand.model.geom_type[hand.geom_ids].astype(np.int64)
+        self._geom_sizes = np.ascontiguousarray(hand.model.geom_size[hand.geom_ids])
+        # Fingers (and the palm, -1) as groups whose bounding spheres cull far points.
+        self._geom_group = np.unique(hand.geom_finger, return_inverse=True)[1].astype(np.int64).reshape(-1)
         self._candidates: list[_CandidatePairs] = []
         self._frozen: np.ndarray | None = None
         self.n_attractive = int(contact.attractive.sum())
@@ -606,13 +615,16 @@ class ContactTask(_ResidualTask):
         candidates = next((c for c in self._candidates if not self._moved_since(c, data)), None)
         if candidates is None:
             # The refresh evaluates the kept pairs at this configuration already.
-            candidates, dist, grad = self._refresh_candidates(data)
+            candidates, values = self._refresh_candidates(data)
             self._candidates = [candidates, *self._candidates[:1]]
         elif candidates.point.size:
-            dist, grad = candidates.pairs.evaluate(data)
+            values = candidates.pairs.evaluate_values(data)
         point, column = candidates.point, candidates.column
         if point.size == 0:
             return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0, dtype=int), np.zeros((0, 3))
+        if kernels.AVAILABLE:
+            return kernels.nearest_of_pairs(values, point, column, self.reach)
+        dist, grad = values[:, 0], values[:, 1:]
         # Pairs are listed point-major (np.nonzero order): a segmented min, then the first
         # pair of each point that attains it, if within that point's reach.
         least = np.minimum.reduceat(dist, candidates.segment_start)
@@ -632,8 +644,9 @@ class ContactTask(_ResidualTask):
         # No surface point of a geom moves more than its centre's shift plus radius x angle.
         return bool(np.any(shift + hand.bound_radius * turn > self.margin))
 
-    def _refresh_candidates(self, data: mujoco.MjData) -> tuple["_CandidatePairs", np.ndarray, np.ndarray]:
-        """New candidate pairs at this configuration, with their (dist (P,), grad (P, 3)).
+    def _refresh_candidates(self, data: mujoco.MjData) -> tuple["_CandidatePairs", np.ndarray]:
+        """New candidate pairs at this configuration, with their distances and gradients
+        (P, 4) there.
 
         With m = ``candidate_margin_m`` and every part moving by at most m, a pair's SDF
         and a point's nearest SDF B each change by at most m. A pair that is a point's
@@ -644,8 +657,20 @@ class ContactTask(_ResidualTask):
         matter (B <= reach + m).
         """
         hand = self.hand
-        seg = segment_distances(data, hand.geom_ids, self._seg_axis, self._seg_half, self.contact.points)
         margin = self.margin
+        if kernels.AVAILABLE:
+            # The same culling as below, one compiled pass per point.
+            point, column, values = kernels.candidate_pairs(
+                data.geom_xpos, data.geom_xmat, hand.geom_ids, self._geom_types, self._geom_sizes,
+                self._seg_axis, self._seg_half, self._seg_radius, self._geom_group, self.contact.points,
+                self.reach, margin)
+            geoms = np.take(hand.geom_ids, column)
+            candidates = _CandidatePairs(
+                point=point, column=column, reference_pos=data.geom_xpos[hand.geom_ids].copy(),
+                reference_mat=data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy(),
+                pairs=GeomPairs(hand.model, geoms, np.take(self.contact.points, point, axis=0)))
+            return candidates, values  # nearest() needs no segment index on this path
+        seg = segment_distances(data, hand.geom_ids, self._seg_axis, self._seg_half, self.contact.points)
         bound = np.minimum(seg.min(axis=1) + 2.0 * margin, self.reach + margin)
         seg -= self._seg_radius[None]  # now the lower bounds
         point, column = np.nonzero(seg <= bound[:, None])
@@ -665,11 +690,16 @@ class ContactTask(_ResidualTask):
             reference_pos=data.geom_xpos[hand.geom_ids].copy(),
             reference_mat=data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3).copy())
         candidates.pairs = GeomPairs(hand.model, geoms[keep], points[keep])
+        self._segment_points(candidates)
+        return candidates, np.column_stack([dist[keep], grad[keep]])
+
+    @staticmethod
+    def _segment_points(candidates: "_CandidatePairs") -> None:
+        """Start (one per point) and point segment (one per pair) of point-major pairs."""
         new_point = (np.concatenate([[True], candidates.point[1:] != candidates.point[:-1]])
-                     if keep.any() else np.zeros(0, bool))
+                     if candidates.point.size else np.zeros(0, bool))
         candidates.segment_start = np.flatnonzero(new_point)
         candidates.segment_id = np.cumsum(new_point) - 1
-        return candidates, dist[keep], grad[keep]
 
     def _geometry(self, configuration) -> dict[str, Any]:
         """What the contact term needs at this configuration apart from frozen gates: the
@@ -949,6 +979,7 @@ class PenetrationLimit(mink.Limit):
         self.contact = contact
         self.allowance = params.penetration_allowance_m
         self.margin = params.penetration_margin_m
+        self.bound = max(params.max_penetration_m, params.penetration_allowance_m)
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> mink.Constraint:
         del dt  # a position-level limit
@@ -968,14 +999,17 @@ class PenetrationLimit(mink.Limit):
         if len(rows_hand) + len(rows_object) == 0:
             return mink.Constraint()
         G = np.concatenate([-rows_hand, rows_object])
-        h = np.concatenate([hand_state["near_dist"], contact_state["dist"][near]]) + self.allowance
-        # Points already deeper than the allowance get no row: deep inside, the object's
-        # field has opposing gradients across its medial axis and rows there would freeze
-        # the step; the penalty task pulls them out. dq = 0 stays feasible (h >= 0).
-        keep = h >= 0.0
+        dist = np.concatenate([hand_state["near_dist"], contact_state["dist"][near]])
+        # A point between the allowance and the acceptance bound deep may not go deeper
+        # (h = 0): without a row the step pushed it past the bound and was refused, which
+        # was how most refused steps ended (bench_optimize.md). Points deeper than the
+        # bound get no row: deep inside, the object's field has opposing gradients across
+        # its medial axis and rows there would freeze the step; the penalty task pulls
+        # them out. dq = 0 stays feasible (h >= 0).
+        keep = dist >= -self.bound
         if not keep.any():
             return mink.Constraint()
-        return mink.Constraint(G=G[keep], h=h[keep])
+        return mink.Constraint(G=G[keep], h=np.maximum(dist[keep] + self.allowance, 0.0))
 
 
 def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):

@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from pipeline import kernels
 from pipeline.errors import InputError
 from pipeline.geometry import (
     GeomPairs,
@@ -251,3 +252,20 @@ def test_segment_bounds_bracket_the_signed_distance(shapes):
     exact = model.geom_type[geoms] != mujoco.mjtGeom.mjGEOM_ELLIPSOID
     assert np.all(dist[:, exact] <= seg[:, exact] + 1e-12)
     assert np.all(dist[:, exact] >= seg[:, exact] - radius[exact] - 1e-12)
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_pairs_equal_the_numpy_distances(shapes, monkeypatch):
+    """The compiled pair loop (pipeline.kernels) gives numpy's distances and gradients for
+    every primitive type, inside and outside, to rounding."""
+    model, data = shapes
+    geoms = np.array([model.geom(n).id for n in EXACT + ["ellipsoid"]])
+    rng = np.random.default_rng(12)
+    column = rng.integers(0, len(geoms), 2000)
+    points = data.geom_xpos[geoms[column]] + rng.uniform(-0.04, 0.04, size=(2000, 3))
+    compiled = GeomPairs(model, geoms[column], points).evaluate(data)
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    reference = GeomPairs(model, geoms[column], points).evaluate(data)
+    assert (reference[0] < 0).sum() > 100 and (reference[0] > 0).sum() > 100
+    assert np.allclose(compiled[0], reference[0], rtol=0, atol=1e-14)
+    assert np.allclose(compiled[1], reference[1], rtol=0, atol=1e-12)

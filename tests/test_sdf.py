@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline import kernels
 from pipeline.objects import bundled_mesh
 from pipeline.sdf import MeshDistance, ObjectSDF, closest_point_on_triangles
 
@@ -129,3 +130,24 @@ def test_save_and_load_round_trip(tmp_path, box_sdf_grid):
     loaded = ObjectSDF.load(path, box_sdf_grid.mesh)
     points = np.random.default_rng(6).uniform(-0.2, 0.2, size=(500, 3))
     assert np.array_equal(loaded.signed_distance(points), box_sdf_grid.signed_distance(points))
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
+    """The compiled grid lookup and exact triangle pass (pipeline.kernels) answer as the
+    numpy code does, to rounding: in the grid, in the exact band, outside the grid."""
+    mesh = trimesh.load(bundled_mesh("mug"), force="mesh")
+    sdf = ObjectSDF.build(mesh)
+    rng = np.random.default_rng(7)
+    points = np.concatenate([mesh.sample(400, seed=8) + rng.normal(scale=0.004, size=(400, 3)),
+                             rng.uniform(mesh.bounds[0] - 0.08, mesh.bounds[1] + 0.08, size=(400, 3))])
+    compiled = [sdf.query(points), sdf.query(points, exact_band=False), sdf.exact.query(points),
+                sdf.in_grid(points)]
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    reference = [sdf.query(points), sdf.query(points, exact_band=False), sdf.exact.query(points),
+                 sdf.in_grid(points)]
+    assert 0 < reference[3].sum() < len(points)  # both inside and outside the grid
+    for got, want in zip(compiled[:3], reference[:3]):
+        for a, b in zip(got, want):
+            assert np.allclose(a, b, rtol=0, atol=1e-12)
+    assert np.array_equal(compiled[3], reference[3])

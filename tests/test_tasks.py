@@ -149,14 +149,16 @@ def test_penetration_task_and_limit_rows_match_finite_differences(hand):
     limit = PenetrationLimit(task, ContactTask(geometry, kinematics, contact, params), params)
     constraint = limit.compute_qp_inequalities(configuration, 1.0)
     state = task.state(configuration)
-    # Hand rows: G = -dSDF(s)/dqvel for near samples not already deeper than the allowance.
-    keep = state["near_dist"] + params.penetration_allowance_m >= 0
+    # Hand rows: G = -dSDF(s)/dqvel for near samples not deeper than the 2 mm bound; those
+    # deeper than the allowance may not go deeper (h = 0), the others down to the allowance.
+    keep = state["near_dist"] >= -params.max_penetration_m
     n_hand = int(keep.sum())
     assert n_hand > 0
     expected = -kinematics.projected_rows(configuration.data, state["near_bodies"][keep],
                                           state["near_points"][keep], state["near_grad"][keep])
     assert np.allclose(constraint.G[:n_hand], expected)
-    assert np.allclose(constraint.h[:n_hand], state["near_dist"][keep] + params.penetration_allowance_m)
+    allowed = np.maximum(state["near_dist"][keep] + params.penetration_allowance_m, 0.0)
+    assert np.allclose(constraint.h[:n_hand], allowed)
     assert np.all(constraint.h >= 0)  # dq = 0 is always feasible
 
 
@@ -312,8 +314,8 @@ def test_attraction_tolerance_band_is_satisfied_contact():
 def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
     """The culled nearest-part search equals the dense one (every part against every
     point, first part on ties) for the points within reach, lists no other point, and
-    gives the same answer at a configuration whatever was evaluated before (candidate
-    refreshes, reuse, two cached candidate sets)."""
+    gives the same answer, bitwise, at a configuration whatever was evaluated before
+    (candidate refreshes, reuse, two cached candidate sets)."""
     hand = load_hand(hand_name)
     params = OptimizeParams()
     rng, geometry, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 7)
@@ -342,8 +344,12 @@ def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
         configuration.update(q)
         got = task.nearest(configuration.data)
         want = dense_nearest(q)
-        for g, w in zip(got, want):
-            np.testing.assert_array_equal(g, w)
+        # The same points and parts; distances and gradients to rounding (the compiled
+        # kernels of pipeline.kernels sum the rotations in another order than numpy).
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[2], want[2])
+        np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got[3], want[3], rtol=0, atol=1e-12)
         answers.append(got)
     assert min(len(a[0]) for a in answers) > 0  # every configuration had points in reach
     for first, again in ((answers[2], answers[-2]), (answers[0], answers[-1])):

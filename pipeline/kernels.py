@@ -1,0 +1,498 @@
+"""Compiled (numba) kernels of the optimizer's inner loop, with the numpy code as reference.
+
+Every optimizer iteration evaluates a few thousand (contact point, hand part) distances,
+a few hundred object-SDF lookups and a few dozen exact point-triangle queries. In numpy
+each of these is a chain of small array operations whose per-call overhead costs more
+than the arithmetic; here each is one loop over its points, compiled once per machine
+(``cache=True`` keeps the machine code in ``__pycache__``, so spawned workers load it in
+milliseconds instead of compiling again).
+
+The kernels repeat the arithmetic of their numpy twins
+(:mod:`pipeline.geometry`'s primitive distances, ``pipeline.sdf.ObjectSDF``'s trilinear
+lookup, ``pipeline.sdf.closest_point_on_triangles``): the results agree to floating-point
+rounding (sums are taken in a different order), which the tests check. Without numba
+(``AVAILABLE`` False) callers keep using the numpy code.
+
+No ``parallel=True``: the optimize stage already runs one worker process per core.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency; the numpy path remains
+    njit = None
+
+AVAILABLE = njit is not None
+
+# MuJoCo geom type codes (mjtGeom), repeated here so the kernels need no mujoco import.
+_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6
+_TINY = 1e-12  # as pipeline.geometry: below it a direction is undefined
+
+
+def _compile(function):
+    """Compiled once per machine (cached); plain Python without numba (callers then take
+    the numpy path, see AVAILABLE)."""
+    return njit(cache=True, nogil=True)(function) if AVAILABLE else function
+
+
+# --------------------------------------------------------------------------------------
+# Primitive signed distances (pipeline.geometry's local SDFs)
+
+
+@_compile
+def local_sdf(geom_type, size, x, y, z, out, row):
+    """Signed distance and local outward unit gradient of point (x, y, z) in a geom's
+    frame; writes out[row] = (dist, gx, gy, gz)."""
+    if geom_type == _SPHERE:
+        norm = np.sqrt(x * x + y * y + z * z)
+        if norm > _TINY:
+            out[row, 1], out[row, 2], out[row, 3] = x / norm, y / norm, z / norm
+        else:
+            out[row, 1], out[row, 2], out[row, 3] = 0.0, 0.0, 1.0
+        out[row, 0] = norm - size[0]
+    elif geom_type == _CAPSULE:
+        h = size[1]
+        oz = z - min(max(z, -h), h)
+        norm = np.sqrt(x * x + y * y + oz * oz)
+        if norm > _TINY:
+            out[row, 1], out[row, 2], out[row, 3] = x / norm, y / norm, oz / norm
+        else:
+            out[row, 1], out[row, 2], out[row, 3] = 1.0, 0.0, 0.0
+        out[row, 0] = norm - size[0]
+    elif geom_type == _BOX:
+        ex, ey, ez = abs(x) - size[0], abs(y) - size[1], abs(z) - size[2]
+        sx = 1.0 if x >= 0 else -1.0
+        sy = 1.0 if y >= 0 else -1.0
+        sz = 1.0 if z >= 0 else -1.0
+        ox, oy, oz = max(ex, 0.0), max(ey, 0.0), max(ez, 0.0)
+        norm = np.sqrt(ox * ox + oy * oy + oz * oz)
+        if norm > 0.0:
+            out[row, 0] = norm
+            out[row, 1], out[row, 2], out[row, 3] = sx * ox / norm, sy * oy / norm, sz * oz / norm
+        else:
+            # Inside: the nearest face, the first axis of largest excess (np.argmax's tie rule).
+            out[row, 1], out[row, 2], out[row, 3] = 0.0, 0.0, 0.0
+            if ex >= ey and ex >= ez:
+                out[row, 0], out[row, 1] = ex, sx
+            elif ey >= ez:
+                out[row, 0], out[row, 2] = ey, sy
+            else:
+                out[row, 0], out[row, 3] = ez, sz
+    elif geom_type == _CYLINDER:
+        radial = np.sqrt(x * x + y * y)
+        if radial > _TINY:
+            rx, ry = x / radial, y / radial
+        else:
+            rx, ry = 1.0, 0.0
+        e0, e1 = radial - size[0], abs(z) - size[1]
+        az = 1.0 if z >= 0 else -1.0
+        o0, o1 = max(e0, 0.0), max(e1, 0.0)
+        norm = np.sqrt(o0 * o0 + o1 * o1)
+        if norm > 0.0:
+            out[row, 0] = norm
+            out[row, 1], out[row, 2], out[row, 3] = o0 * rx / norm, o0 * ry / norm, o1 * az / norm
+        else:
+            out[row, 0] = max(e0, e1)
+            if e0 >= e1:
+                out[row, 1], out[row, 2], out[row, 3] = rx, ry, 0.0
+            else:
+                out[row, 1], out[row, 2], out[row, 3] = 0.0, 0.0, az
+    else:  # ellipsoid: first-order distance f / |grad f| of f = |x / r| - 1
+        a, b, c = size[0], size[1], size[2]
+        scaled = np.sqrt((x / a) ** 2 + (y / b) ** 2 + (z / c) ** 2)
+        div = scaled if scaled > _TINY else 1.0
+        fx, fy, fz = x / a**2 / div, y / b**2 / div, z / c**2 / div
+        norm = np.sqrt(fx * fx + fy * fy + fz * fz)
+        if norm > _TINY:
+            out[row, 0] = (scaled - 1.0) / norm
+            out[row, 1], out[row, 2], out[row, 3] = fx / norm, fy / norm, fz / norm
+        else:
+            out[row, 0] = -min(a, min(b, c))
+            out[row, 1], out[row, 2], out[row, 3] = 0.0, 0.0, 1.0
+
+
+@_compile
+def pair_world(geom_xpos, geom_xmat, geom, geom_type, size, px, py, pz, out, row):
+    """out[row] = (dist, world gradient) of world point p against one geom."""
+    cx, cy, cz = px - geom_xpos[geom, 0], py - geom_xpos[geom, 1], pz - geom_xpos[geom, 2]
+    m = geom_xmat[geom]  # row-major local -> world rotation
+    # local = R^T (p - c)
+    lx = m[0] * cx + m[3] * cy + m[6] * cz
+    ly = m[1] * cx + m[4] * cy + m[7] * cz
+    lz = m[2] * cx + m[5] * cy + m[8] * cz
+    local_sdf(geom_type, size, lx, ly, lz, out, row)
+    gx, gy, gz = out[row, 1], out[row, 2], out[row, 3]
+    out[row, 1] = m[0] * gx + m[1] * gy + m[2] * gz
+    out[row, 2] = m[3] * gx + m[4] * gy + m[5] * gz
+    out[row, 3] = m[6] * gx + m[7] * gy + m[8] * gz
+
+
+@_compile
+def pair_distances(geom_xpos, geom_xmat, geoms, types, sizes, points):
+    """(P, 4): signed distance and world gradient of points[i] against geoms[i].
+
+    Args:
+        geom_xpos: (ngeom, 3) ``data.geom_xpos``.
+        geom_xmat: (ngeom, 9) ``data.geom_xmat``.
+        geoms: (P,) model geom ids; types: (P,) their types; sizes: (P, 3) sizes.
+        points: (P, 3) world points.
+    """
+    out = np.empty((len(geoms), 4))
+    for i in range(len(geoms)):
+        pair_world(geom_xpos, geom_xmat, geoms[i], types[i], sizes[i],
+                   points[i, 0], points[i, 1], points[i, 2], out, i)
+    return out
+
+
+@_compile
+def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_half, seg_radius,
+                    group, points, reach, margin):
+    """The (point, part) pairs of ``tasks.ContactTask._refresh_candidates``, point-major.
+
+    For every point: inner-segment distances to all G parts give bounds
+    ``seg - radius <= SDF <= seg``; parts whose lower bound exceeds
+    ``min(min seg + 2 margin, reach + margin)`` are dropped, the rest get exact
+    distances, and a pair is kept if its distance is at most
+    ``min(best + 2 margin, reach + margin)`` (best: the point's least exact distance).
+
+    Parts come in groups (``group``, (G,) ids 0..K-1, e.g. fingers): a sphere about each
+    group holds the capsules of its segment bounds, so a point farther than
+    ``reach + margin`` from a group's sphere has every lower bound of that group above
+    ``reach + margin`` and skips its segments. That changes nothing: those parts would be
+    dropped, and the bound above is then ``reach + margin`` whatever their segments.
+
+    Returns:
+        point (K,), column (K,) index into geom_ids, values (K, 4) distance + gradient.
+    """
+    n, g = len(points), len(geom_ids)
+    point_out = np.empty(n * g, dtype=np.int64)
+    column_out = np.empty(n * g, dtype=np.int64)
+    values = np.empty((n * g, 4))
+    seg = np.empty(g)
+    centre = np.empty((g, 3))
+    direction = np.empty((g, 3))
+    for j in range(g):
+        geom = geom_ids[j]
+        a = seg_axis[j]
+        for k in range(3):
+            centre[j, k] = geom_xpos[geom, k]
+            direction[j, k] = geom_xmat[geom, 3 * k + a]  # column a of R: the segment's axis
+    n_groups = group.max() + 1 if g else 0
+    group_centre = np.zeros((n_groups, 3))
+    group_radius = np.zeros(n_groups)
+    members = np.zeros(n_groups)
+    for j in range(g):
+        members[group[j]] += 1.0
+        for k in range(3):
+            group_centre[group[j], k] += centre[j, k]
+    for q in range(n_groups):
+        for k in range(3):
+            group_centre[q, k] /= max(members[q], 1.0)
+    for j in range(g):
+        q = group[j]
+        off = np.sqrt((centre[j, 0] - group_centre[q, 0]) ** 2 + (centre[j, 1] - group_centre[q, 1]) ** 2
+                      + (centre[j, 2] - group_centre[q, 2]) ** 2)
+        group_radius[q] = max(group_radius[q], off + seg_half[j] + seg_radius[j])
+    near_group = np.empty(n_groups, dtype=np.bool_)
+    count = 0
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        far = reach[i] + margin
+        any_near = False
+        for q in range(n_groups):
+            gap = np.sqrt((px - group_centre[q, 0]) ** 2 + (py - group_centre[q, 1]) ** 2
+                          + (pz - group_centre[q, 2]) ** 2) - group_radius[q]
+            near_group[q] = gap <= far
+            any_near = any_near or near_group[q]
+        if not any_near:
+            continue
+        upper = np.inf
+        for j in range(g):
+            if not near_group[group[j]]:
+                seg[j] = np.inf
+                continue
+            dx, dy, dz = px - centre[j, 0], py - centre[j, 1], pz - centre[j, 2]
+            t = dx * direction[j, 0] + dy * direction[j, 1] + dz * direction[j, 2]
+            t = min(max(t, -seg_half[j]), seg_half[j])
+            ex, ey, ez = dx - t * direction[j, 0], dy - t * direction[j, 1], dz - t * direction[j, 2]
+            seg[j] = np.sqrt(ex * ex + ey * ey + ez * ez)
+            upper = min(upper, seg[j])
+        bound = min(upper + 2.0 * margin, reach[i] + margin)
+        first = count
+        best = np.inf
+        for j in range(g):
+            if seg[j] - seg_radius[j] <= bound:
+                pair_world(geom_xpos, geom_xmat, geom_ids[j], types[j], sizes[j], px, py, pz,
+                           values, count)
+                best = min(best, values[count, 0])
+                point_out[count] = i
+                column_out[count] = j
+                count += 1
+        keep_below = min(best + 2.0 * margin, reach[i] + margin)
+        kept = first
+        for r in range(first, count):
+            if values[r, 0] <= keep_below:
+                if kept != r:
+                    point_out[kept] = point_out[r]
+                    column_out[kept] = column_out[r]
+                    for k in range(4):
+                        values[kept, k] = values[r, k]
+                kept += 1
+        count = kept
+    return point_out[:count].copy(), column_out[:count].copy(), values[:count].copy()
+
+
+# --------------------------------------------------------------------------------------
+# Object SDF: trilinear grid lookup, exact point-triangle candidates
+
+
+@_compile
+def trilinear(table, shape, origin, spacing, points):
+    """(N, 4) trilinear interpolation of the (nx * ny * nz, 4) node table at points,
+    clamped into the grid (``ObjectSDF._interpolate``)."""
+    n = len(points)
+    out = np.zeros((n, 4))
+    s1, s2 = shape[1] * shape[2], shape[2]
+    for i in range(n):
+        base = 0
+        f0 = f1 = f2 = 0.0
+        for k in range(3):
+            u = (points[i, k] - origin[k]) / spacing
+            u = min(max(u, 0.0), shape[k] - 1.0)
+            c = min(np.int64(u), shape[k] - 2)
+            if k == 0:
+                base += c * s1
+                f0 = u - c
+            elif k == 1:
+                base += c * s2
+                f1 = u - c
+            else:
+                base += c
+                f2 = u - c
+        g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+        for bit in range(8):
+            i0, i1, i2 = bit >> 2 & 1, bit >> 1 & 1, bit & 1
+            w = (f0 if i0 else g0) * (f1 if i1 else g1) * (f2 if i2 else g2)
+            node = base + i0 * s1 + i1 * s2 + i2
+            for k in range(4):
+                out[i, k] += w * table[node, k]
+    return out
+
+
+@_compile
+def closest_on_triangle(px, py, pz, a, b, c, out):
+    """Closest point of triangle (a, b, c) to p (Ericson 5.1.5); out[:3] = point, returns
+    the feature code (0 face, 1-3 vertex a/b/c, 4 edge ab, 5 edge bc, 6 edge ca)."""
+    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    apx, apy, apz = px - a[0], py - a[1], pz - a[2]
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0 and d2 <= 0:
+        out[0], out[1], out[2] = a[0], a[1], a[2]
+        return 1
+    bpx, bpy, bpz = px - b[0], py - b[1], pz - b[2]
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0 and d4 <= d3:
+        out[0], out[1], out[2] = b[0], b[1], b[2]
+        return 2
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        t = d1 / (d1 - d3) if d1 - d3 != 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        out[0], out[1], out[2] = a[0] + abx * t, a[1] + aby * t, a[2] + abz * t
+        return 4
+    cpx, cpy, cpz = px - c[0], py - c[1], pz - c[2]
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0 and d5 <= d6:
+        out[0], out[1], out[2] = c[0], c[1], c[2]
+        return 3
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        t = d2 / (d2 - d6) if d2 - d6 != 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        out[0], out[1], out[2] = a[0] + acx * t, a[1] + acy * t, a[2] + acz * t
+        return 6
+    va = d3 * d6 - d5 * d4
+    e43, e56 = d4 - d3, d5 - d6
+    if va <= 0 and e43 >= 0 and e56 >= 0:
+        t = e43 / (e43 + e56) if e43 + e56 != 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        out[0] = b[0] + (c[0] - b[0]) * t
+        out[1] = b[1] + (c[1] - b[1]) * t
+        out[2] = b[2] + (c[2] - b[2]) * t
+        return 5
+    denom = va + vb + vc
+    v = vb / denom if denom != 0 else 0.0
+    w = vc / denom if denom != 0 else 0.0
+    out[0], out[1], out[2] = a[0] + abx * v + acx * w, a[1] + aby * v + acy * w, a[2] + abz * v + acz * w
+    return 0
+
+
+@_compile
+def nearest_triangles(points, candidates, vertices, faces, feature_normals):
+    """Exact signed distance over candidate triangles (``MeshDistance._query_chunk``).
+
+    Args:
+        points: (N, 3) query points.
+        candidates: (N, C) face indices to test; entries < 0 are skipped.
+        vertices: (V, 3), faces: (F, 3) the mesh.
+        feature_normals: (F, 7, 3) pseudo-normal of every (face, feature).
+
+    Returns:
+        dist (N,), closest (N, 3), direction (N, 3) outward unit, face (N,).
+    """
+    n, k = candidates.shape
+    dist = np.empty(n)
+    closest = np.empty((n, 3))
+    direction = np.empty((n, 3))
+    face_out = np.empty(n, dtype=np.int64)
+    cp = np.empty(3)
+    best_point = np.empty(3)
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        best = np.inf
+        best_face, best_feature = 0, 0
+        for j in range(k):
+            f = candidates[i, j]
+            if f < 0:
+                continue
+            feature = closest_on_triangle(px, py, pz, vertices[faces[f, 0]], vertices[faces[f, 1]],
+                                          vertices[faces[f, 2]], cp)
+            d2 = (px - cp[0]) ** 2 + (py - cp[1]) ** 2 + (pz - cp[2]) ** 2
+            if d2 < best:  # strict: the first of equal candidates wins, as argmin
+                best, best_face, best_feature = d2, f, feature
+                best_point[0], best_point[1], best_point[2] = cp[0], cp[1], cp[2]
+        nx = feature_normals[best_face, best_feature, 0]
+        ny = feature_normals[best_face, best_feature, 1]
+        nz = feature_normals[best_face, best_feature, 2]
+        ox, oy, oz = px - best_point[0], py - best_point[1], pz - best_point[2]
+        unsigned = np.sqrt(best)
+        sign = -1.0 if ox * nx + oy * ny + oz * nz < 0 else 1.0
+        if unsigned > 1e-9:
+            direction[i, 0] = ox / unsigned * sign
+            direction[i, 1] = oy / unsigned * sign
+            direction[i, 2] = oz / unsigned * sign
+        else:
+            norm = max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
+            direction[i, 0], direction[i, 1], direction[i, 2] = nx / norm, ny / norm, nz / norm
+        dist[i] = sign * unsigned
+        closest[i, 0], closest[i, 1], closest[i, 2] = best_point[0], best_point[1], best_point[2]
+        face_out[i] = best_face
+    return dist, closest, direction, face_out
+
+
+@_compile
+def nearest_of_pairs(values, point, column, reach):
+    """Every point's nearest part among its candidate pairs (``ContactTask.nearest``).
+
+    Args:
+        values: (P, 4) distance and gradient of every pair; point: (P,) its contact point,
+            point-major (a point's pairs are consecutive); column: (P,) its part.
+        reach: (N,) per-point reach: a point whose nearest distance is not below it is left out.
+
+    Returns:
+        index (K,), dist (K,), column (K,), grad (K, 3): the first pair of least distance
+        of every point within reach.
+    """
+    p = len(point)
+    rows = np.empty(p, dtype=np.int64)
+    count = 0
+    start = 0
+    while start < p:
+        end = start + 1
+        best = start
+        while end < p and point[end] == point[start]:
+            if values[end, 0] < values[best, 0]:
+                best = end
+            end += 1
+        if values[best, 0] < reach[point[start]]:
+            rows[count] = best
+            count += 1
+        start = end
+    index = np.empty(count, dtype=np.int64)
+    dist = np.empty(count)
+    col = np.empty(count, dtype=np.int64)
+    grad = np.empty((count, 3))
+    for r in range(count):
+        b = rows[r]
+        index[r], dist[r], col[r] = point[b], values[b, 0], column[b]
+        grad[r, 0], grad[r, 1], grad[r, 2] = values[b, 1], values[b, 2], values[b, 3]
+    return index, dist, col, grad
+
+
+@_compile
+def in_grid(shape, origin, spacing, points):
+    """(N,) True where a point lies inside the grid's node box (``ObjectSDF.in_grid``)."""
+    n = len(points)
+    out = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        inside = True
+        for k in range(3):
+            u = (points[i, k] - origin[k]) / spacing
+            if not (u >= 0 and u <= shape[k] - 1):
+                inside = False
+        out[i] = inside
+    return out
+
+
+OUTSIDE, IN_BAND, FLAT = 1, 2, 4
+"""Flags of :func:`grid_query`: outside the grid, within the exact band, no gradient."""
+
+
+@_compile
+def grid_query(table, shape, origin, spacing, points, band):
+    """Grid answer of ``ObjectSDF.query`` and which points need the exact mesh.
+
+    Returns:
+        values (N, 4): interpolated distance and unit gradient (``grad / max(|grad|, 1e-12)``);
+        flags (N,) uint8: OUTSIDE the grid, IN_BAND (|dist| < band, inside the grid),
+        FLAT (inside the grid, |grad| < 1e-9).
+    """
+    values = trilinear(table, shape, origin, spacing, points)
+    inside = in_grid(shape, origin, spacing, points)
+    flags = np.zeros(len(points), dtype=np.uint8)
+    for i in range(len(points)):
+        norm = np.sqrt(values[i, 1] ** 2 + values[i, 2] ** 2 + values[i, 3] ** 2)
+        div = max(norm, 1e-12)
+        values[i, 1], values[i, 2], values[i, 3] = values[i, 1] / div, values[i, 2] / div, values[i, 3] / div
+        if not inside[i]:
+            flags[i] = OUTSIDE
+        else:
+            if abs(values[i, 0]) < band:
+                flags[i] |= IN_BAND
+            if norm < 1e-9:
+                flags[i] |= FLAT
+    return values, flags
+
+
+@_compile
+def projected_rows(jac_pos, jac_rot, row_of_body, body_pos, bodies, points, directions):
+    """``d . (Jp[b] + [(p - x_b) x] Jr[b])`` rows of ``tasks.Kinematics.projected_rows``.
+
+    Args:
+        jac_pos, jac_rot: (B, 3, nv) translational / rotational body Jacobians.
+        row_of_body: (nbody,) row of every body in them.
+        body_pos: (nbody, 3) ``data.xpos``.
+        bodies: (N,) body of every point; points, directions: (N, 3).
+
+    Returns:
+        (N, nv) rows.
+    """
+    n, nv = len(bodies), jac_pos.shape[2]
+    out = np.empty((n, nv))
+    for i in range(n):
+        b = bodies[i]
+        r = row_of_body[b]
+        dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
+        lx, ly, lz = points[i, 0] - body_pos[b, 0], points[i, 1] - body_pos[b, 1], points[i, 2] - body_pos[b, 2]
+        cx, cy, cz = ly * dz - lz * dy, lz * dx - lx * dz, lx * dy - ly * dx
+        for j in range(nv):
+            out[i, j] = (dx * jac_pos[r, 0, j] + dy * jac_pos[r, 1, j] + dz * jac_pos[r, 2, j]
+                         + cx * jac_rot[r, 0, j] + cy * jac_rot[r, 1, j] + cz * jac_rot[r, 2, j])
+    return out
