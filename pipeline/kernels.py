@@ -148,6 +148,13 @@ def pair_distances(geom_xpos, geom_xmat, geoms, types, sizes, points):
 
 
 @_compile
+def _grown_int(array, count, capacity):
+    grown = np.empty(capacity, dtype=np.int64)
+    grown[:count] = array[:count]
+    return grown
+
+
+@_compile
 def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_half, seg_radius,
                     group, points, reach, margin):
     """The (point, part) pairs of ``tasks.ContactTask._refresh_candidates``, point-major.
@@ -168,9 +175,12 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
         point (K,), column (K,) index into geom_ids, values (K, 4) distance + gradient.
     """
     n, g = len(points), len(geom_ids)
-    point_out = np.empty(n * g, dtype=np.int64)
-    column_out = np.empty(n * g, dtype=np.int64)
-    values = np.empty((n * g, 4))
+    # Output buffers grow as needed: n * g rows up front would be megabytes per call for a
+    # few thousand kept pairs.
+    capacity = max(4 * n, g)
+    point_out = np.empty(capacity, dtype=np.int64)
+    column_out = np.empty(capacity, dtype=np.int64)
+    values = np.empty((capacity, 4))
     seg = np.empty(g)
     centre = np.empty((g, 3))
     direction = np.empty((g, 3))
@@ -221,6 +231,13 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
             seg[j] = np.sqrt(ex * ex + ey * ey + ez * ez)
             upper = min(upper, seg[j])
         bound = min(upper + 2.0 * margin, reach[i] + margin)
+        if count + g > capacity:
+            capacity = 2 * capacity + g
+            point_out = _grown_int(point_out, count, capacity)
+            column_out = _grown_int(column_out, count, capacity)
+            grown = np.empty((capacity, 4))
+            grown[:count] = values[:count]
+            values = grown
         first = count
         best = np.inf
         for j in range(g):
@@ -496,3 +513,58 @@ def projected_rows(jac_pos, jac_rot, row_of_body, body_pos, bodies, points, dire
             out[i, j] = (dx * jac_pos[r, 0, j] + dy * jac_pos[r, 1, j] + dz * jac_pos[r, 2, j]
                          + cx * jac_rot[r, 0, j] + cy * jac_rot[r, 1, j] + cz * jac_rot[r, 2, j])
     return out
+
+
+@_compile
+def self_collision_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, bound_radius, finger, excluded,
+                         sample_start, sample_count, sample_local):
+    """Samples of one finger against parts of other fingers (``tasks.self_collision_pairs``).
+
+    Geom pairs (a, b) of different fingers (both >= 0, not ``excluded``) whose bounding
+    spheres overlap, in row-major (a, b) order; every sample of a (stored geom by geom:
+    ``sample_start[a] + range(sample_count[a])``) inside b's bounding sphere gets b's
+    signed distance and gradient.
+
+    Returns:
+        sample (P,), column (P,) index of b, values (P, 4) distance + world gradient.
+    """
+    g = len(geom_ids)
+    capacity = 256
+    sample_out = np.empty(capacity, dtype=np.int64)
+    column_out = np.empty(capacity, dtype=np.int64)
+    values = np.empty((capacity, 4))
+    count = 0
+    for a in range(g):
+        if finger[a] < 0:
+            continue
+        ga = geom_ids[a]
+        m = geom_xmat[ga]
+        for b in range(g):
+            if finger[b] < 0 or finger[b] == finger[a] or excluded[a, b]:
+                continue
+            gb = geom_ids[b]
+            apart = np.sqrt((geom_xpos[ga, 0] - geom_xpos[gb, 0]) ** 2 + (geom_xpos[ga, 1] - geom_xpos[gb, 1]) ** 2
+                            + (geom_xpos[ga, 2] - geom_xpos[gb, 2]) ** 2)
+            if not apart < bound_radius[a] + bound_radius[b]:
+                continue
+            for s in range(sample_start[a], sample_start[a] + sample_count[a]):
+                lx, ly, lz = sample_local[s, 0], sample_local[s, 1], sample_local[s, 2]
+                px = geom_xpos[ga, 0] + m[0] * lx + m[1] * ly + m[2] * lz
+                py = geom_xpos[ga, 1] + m[3] * lx + m[4] * ly + m[5] * lz
+                pz = geom_xpos[ga, 2] + m[6] * lx + m[7] * ly + m[8] * lz
+                gap = np.sqrt((px - geom_xpos[gb, 0]) ** 2 + (py - geom_xpos[gb, 1]) ** 2
+                              + (pz - geom_xpos[gb, 2]) ** 2)
+                if not gap < bound_radius[b]:
+                    continue
+                if count == capacity:
+                    capacity *= 2
+                    sample_out = _grown_int(sample_out, count, capacity)
+                    column_out = _grown_int(column_out, count, capacity)
+                    grown = np.empty((capacity, 4))
+                    grown[:count] = values[:count]
+                    values = grown
+                pair_world(geom_xpos, geom_xmat, gb, types[b], sizes[b], px, py, pz, values, count)
+                sample_out[count] = s
+                column_out[count] = b
+                count += 1
+    return sample_out[:count].copy(), column_out[:count].copy(), values[:count].copy()

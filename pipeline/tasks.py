@@ -166,6 +166,25 @@ class HandGeometry:
             attract_distance_m=None if attract is None else float(attract),
             palm_body_id=hand.palm_body_id, approach_axis=hand.approach_axis)
 
+    def compiled_view(self) -> tuple:
+        """The hand's arrays as :func:`pipeline.kernels.self_collision_pairs` takes them
+        (after the model geom poses): built on first use, rebuilt if the exclusions change."""
+        key = self.self_pairs_excluded.tobytes()
+        cached = getattr(self, "_compiled_view", None)
+        if cached is None or cached[0] != key:
+            counts = np.bincount(self.sample_geom, minlength=len(self.geom_ids)).astype(np.int64)
+            view = (np.asarray(self.geom_ids, dtype=np.int64),
+                    self.model.geom_type[self.geom_ids].astype(np.int64),
+                    np.ascontiguousarray(self.model.geom_size[self.geom_ids]),
+                    np.ascontiguousarray(self.bound_radius, dtype=float),
+                    np.asarray(self.geom_finger, dtype=np.int64),
+                    np.ascontiguousarray(self.self_pairs_excluded, dtype=np.bool_),
+                    np.cumsum(counts) - counts, counts,
+                    np.ascontiguousarray(self.sample_local, dtype=float))
+            cached = (key, view)
+            self._compiled_view = cached
+        return cached[1]
+
     def sample_world(self, data: mujoco.MjData, index: np.ndarray | None = None) -> np.ndarray:
         """(S, 3) world positions of the surface samples (or of those at ``index``)."""
         index = slice(None) if index is None else np.asarray(index, dtype=int)
@@ -1023,6 +1042,9 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
         grad (P, 3)): sample index, geom column, signed distance of the sample to that
         part and the part's outward gradient there.
     """
+    if kernels.AVAILABLE:
+        sample, column, values = kernels.self_collision_pairs(data.geom_xpos, data.geom_xmat, *hand.compiled_view())
+        return (sample, column, values[:, 0], values[:, 1:]) if sample.size else None
     centres = data.geom_xpos[hand.geom_ids]
     finger = hand.geom_finger
     apart = np.linalg.norm(centres[:, None] - centres[None], axis=-1)

@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from pipeline import kernels
 from pipeline.errors import ContactMapError
 from pipeline.geometry import nearest_part
 from pipeline.hands import load_hand
@@ -24,6 +25,7 @@ from pipeline.tasks import (
     PenetrationTask,
     SelfCollisionTask,
     ThumbContactTask,
+    self_collision_pairs,
 )
 
 HANDS = ["human20", "allegro", "barrett"]
@@ -379,3 +381,32 @@ def test_thumb_query_shared_with_the_penetration_task_gives_the_same_state(grid_
     assert a["error"].size == 1
     np.testing.assert_array_equal(a["error"], b["error"])
     np.testing.assert_array_equal(a["jacobian"], b["jacobian"])
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_compiled_self_collision_pairs_equal_the_numpy_ones(hand_name, monkeypatch):
+    """The compiled self-collision pass lists the same (sample, part) pairs in the same
+    order as the numpy one, with its distances to rounding, on closed-up hands."""
+    hand = load_hand(hand_name)
+    geometry = HandGeometry.from_hand(hand, OptimizeParams())
+    data = mujoco.MjData(hand.model)
+    rng = np.random.default_rng(4)
+    found = 0
+    for _ in range(12):
+        data.qpos[:] = hand.model.qpos0
+        data.qpos[hand.joint_qpos_adr] = rng.uniform(hand.joint_lower, hand.joint_upper)
+        mujoco.mj_kinematics(hand.model, data)
+        compiled = self_collision_pairs(geometry, data)
+        with monkeypatch.context() as patch:
+            patch.setattr(kernels, "AVAILABLE", False)
+            reference = self_collision_pairs(geometry, data)
+        assert (compiled is None) == (reference is None)
+        if reference is None:
+            continue
+        found += len(reference[0])
+        np.testing.assert_array_equal(compiled[0], reference[0])
+        np.testing.assert_array_equal(compiled[1], reference[1])
+        np.testing.assert_allclose(compiled[2], reference[2], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(compiled[3], reference[3], rtol=0, atol=1e-12)
+    assert found > 0

@@ -90,8 +90,12 @@ class OptimizeParams:
     """Lower bound of the adaptive damping (keeps the QP strictly convex)."""
     max_rejections: int = 6
     """Consecutive rejected steps after which a grasp counts as converged."""
-    relative_tolerance: float = 1e-3
-    """Stop when the objective's relative decrease falls below this."""
+    relative_tolerance: float = 1e-2
+    """Stop when an accepted step lowers the objective by less than this fraction. This
+    project's choice, measured on the bench's D (benchmarks/bench_optimize.py): with the
+    no-deeper penetration rows steps are rarely refused, and 1e-3 spent ~40 % more
+    iterations on a creeping tail (mean L 0.018 vs 0.027 at 1e-2; before those rows,
+    1e-3 ended at 0.043)."""
     absolute_tolerance: float = 1e-6
     """Stop once L is below this (L's units: weight x m^2; with lambda_a / N_a ~ 3, one
     attractive point 0.6 mm off gives ~1e-6; maps from specs end near 1e-2): with a
