@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pickle
 import resource
 import tempfile
 import time
@@ -96,6 +97,36 @@ def scipy_baseline(optimizer, qpos0: np.ndarray, max_nfev: int) -> tuple[float, 
     return optimizer.true_objective(), seconds, int(result.nfev), optimizer.penetration_mm()
 
 
+COLD_START = """
+import pickle, sys, time
+start = time.perf_counter()
+from pipeline.optimize import GraspOptimizer
+geometry, contact, sdf, params, qpos = pickle.load(open(sys.argv[1], "rb"))
+optimizer = GraspOptimizer(geometry, contact, sdf, params)
+ready = time.perf_counter()
+optimizer.optimize(qpos[0])
+first = time.perf_counter()
+optimizer.optimize(qpos[1])
+print(ready - start, first - ready, time.perf_counter() - first)
+"""
+"""A fresh process: imports + optimizer, first grasp (compiles or loads the numba kernels),
+second grasp (steady state), seconds."""
+
+
+def process_start(payload: Path, numba_cache: Path | None) -> list[float]:
+    """[start-up s, first grasp s, second grasp s] of a fresh process; with ``numba_cache``
+    an empty folder, the kernels are compiled as on a machine that never ran them."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    if numba_cache is not None:
+        env["NUMBA_CACHE_DIR"] = str(numba_cache)
+    out = subprocess.run([sys.executable, "-c", COLD_START, str(payload)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, check=True).stdout
+    return [float(x) for x in out.split()[-3:]]
+
+
 def cpu_seconds() -> float:
     """CPU time of this process and of its finished children (the workers), seconds."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -105,7 +136,8 @@ def cpu_seconds() -> float:
 def main() -> None:
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
-    from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
+    from pipeline import kernels
+    from pipeline.optimize import GraspOptimizer, _portable_sdf, grasp_qpos, optimize_grasps, optimize_qpos
     from pipeline.contact import build_contact_map
     from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
     from pipeline.sample import sample_grasps
@@ -136,7 +168,9 @@ def main() -> None:
             runs[workers] = result
             rows.append([f"mink + daqp, {workers} worker(s)", len(subset), seconds, len(subset) / seconds,
                          cpu, len(subset) / cpu, float(np.median(result.scores["residual"])),
-                         float(np.median(result.scores["iterations"])),
+                         float(np.mean(result.scores["residual"])), float(np.median(result.scores["l_grasp"])),
+                         float(np.mean(result.scores["l_grasp"])),
+                         float(np.mean(result.scores["iterations"])),
                          float(np.mean(result.scores["l_grasp"] < result.scores["l_grasp_initial"])),
                          float(result.scores["penetration_mm"].max())])
 
@@ -153,7 +187,16 @@ def main() -> None:
         rows.append(["mink + daqp, 1 warm optimizer in this process (no start-up)", len(D), warm_seconds,
                      len(D) / warm_seconds, warm_cpu, len(D) / warm_cpu,
                      float(np.median([r.residual for r in warm_results])),
-                     float(np.median([r.iterations for r in warm_results])), "", ""])
+                     float(np.mean([r.residual for r in warm_results])),
+                     float(np.median([r.l_grasp for r in warm_results])),
+                     float(np.mean([r.l_grasp for r in warm_results])),
+                     float(np.mean([r.iterations for r in warm_results])), "", ""])
+        # Fresh processes as the batch spawns them: numba kernels compiled (empty cache) or
+        # loaded from the cache that the runs above filled.
+        payload = tmp / "problem.pkl"
+        payload.write_bytes(pickle.dumps((geometry, contact, _portable_sdf(obj.sdf), params, all_qpos[:2])))
+        cold = process_start(payload, tmp / "empty_numba_cache")
+        cached = process_start(payload, None)
         start = time.perf_counter()
         optimize_qpos(geometry, contact, obj.sdf, all_qpos[:2], params, workers=2, chunk=1)
         # Two grasps on two workers: the start-up plus about one grasp's time.
@@ -198,9 +241,9 @@ def main() -> None:
                                  float(np.median([r.iterations for r in swept_runs])),
                                  float(max(r.penetration_mm for r in swept_runs))])
         rows.append([f"scipy least_squares trf (FD Jacobian), 1 process", len(qpos), seconds,
-                     len(qpos) / seconds, "", "", "", evaluations / len(qpos), "", ""])
+                     len(qpos) / seconds, "", "", "", "", "", "", evaluations / len(qpos), "", ""])
         rows.append([f"mink + daqp, same {len(qpos)} grasps, 1 process", len(qpos), ours_seconds,
-                     len(qpos) / ours_seconds, "", "", "", "", "", ""])
+                     len(qpos) / ours_seconds, "", "", "", "", "", "", "", "", ""])
 
     decreased = runs[2].scores["l_grasp"] < runs[2].scores["l_grasp_initial"]
     estimate = startup + 2048 / (2 * len(D) / warm_cpu)
@@ -214,8 +257,13 @@ Object `{OBJECT}` (bundled), hand `{HAND}`, intent `use` (the object's spec), D 
 cores for Allegro.
 
 {markdown_table(["solver", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "grasps per CPU-s",
-                 "median L", "median iterations (scipy: evaluations)", "L_grasp decreased",
-                 "max penetration mm"], rows)}
+                 "median L", "mean L", "median L_grasp", "mean L_grasp",
+                 "mean iterations (scipy: evaluations)", "L_grasp decreased", "max penetration mm"], rows)}
+
+- Compiled kernels (numba, `pipeline/kernels.py`): {"on" if kernels.AVAILABLE else "OFF (numba missing)"}.
+  A fresh process (imports and optimizer {cached[0]:.2f} s): first grasp {cold[1]:.2f} s with an
+  empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
+  with the cache filled; a second grasp {cached[2]:.3f} s.
 
 - Start-up of 2 spawned workers (imports, optimizer, exact mesh query): {startup:.2f} s.
   Estimate for a 2048-grasp D on 2 cores, each at the warm optimizer's rate per CPU-second:

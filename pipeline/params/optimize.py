@@ -63,7 +63,7 @@ class OptimizeParams:
     penetration_margin_m: float = 0.015
     """Hand samples and contact points closer than this to the other surface get a
     non-penetration row in the QP, metres."""
-    candidate_margin_m: float = 0.005
+    candidate_margin_m: float = 0.01
     """Contact-point / hand-part candidate pairs are recomputed once a part has moved this
     far since the last time (an exact speed-up: see ContactTask.nearest), metres."""
     max_penetration_m: float = 0.002
