@@ -5,7 +5,7 @@ a few hundred object-SDF lookups and a few dozen exact point-triangle queries. I
 each of these is a chain of small array operations whose per-call overhead costs more
 than the arithmetic; here each is one loop over its points, compiled once per machine
 (``cache=True`` keeps the machine code in ``__pycache__``, so spawned workers load it in
-milliseconds instead of compiling again).
+a fraction of a second instead of compiling again, ~10 s).
 
 The kernels repeat the arithmetic of their numpy twins
 (:mod:`pipeline.geometry`'s primitive distances, ``pipeline.sdf.ObjectSDF``'s trilinear
@@ -300,54 +300,58 @@ def trilinear(table, shape, origin, spacing, points):
 
 
 @_compile
-def closest_on_triangle(px, py, pz, a, b, c, out):
-    """Closest point of triangle (a, b, c) to p (Ericson 5.1.5); out[:3] = point, returns
-    the feature code (0 face, 1-3 vertex a/b/c, 4 edge ab, 5 edge bc, 6 edge ca)."""
-    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    apx, apy, apz = px - a[0], py - a[1], pz - a[2]
+def closest_on_triangle(px, py, pz, vertices, ia, ib, ic, out):
+    """Closest point of triangle (a, b, c) = vertices[ia, ib, ic] to p (Ericson 5.1.5);
+    out[:3] = point, returns the feature code (0 face, 1-3 vertex a/b/c, 4 edge ab, 5 edge
+    bc, 6 edge ca)."""
+    a0, a1, a2 = vertices[ia, 0], vertices[ia, 1], vertices[ia, 2]
+    b0, b1, b2 = vertices[ib, 0], vertices[ib, 1], vertices[ib, 2]
+    c0, c1, c2 = vertices[ic, 0], vertices[ic, 1], vertices[ic, 2]
+    abx, aby, abz = b0 - a0, b1 - a1, b2 - a2
+    acx, acy, acz = c0 - a0, c1 - a1, c2 - a2
+    apx, apy, apz = px - a0, py - a1, pz - a2
     d1 = abx * apx + aby * apy + abz * apz
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0 and d2 <= 0:
-        out[0], out[1], out[2] = a[0], a[1], a[2]
+        out[0], out[1], out[2] = a0, a1, a2
         return 1
-    bpx, bpy, bpz = px - b[0], py - b[1], pz - b[2]
+    bpx, bpy, bpz = px - b0, py - b1, pz - b2
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0 and d4 <= d3:
-        out[0], out[1], out[2] = b[0], b[1], b[2]
+        out[0], out[1], out[2] = b0, b1, b2
         return 2
     vc = d1 * d4 - d3 * d2
     if vc <= 0 and d1 >= 0 and d3 <= 0:
         t = d1 / (d1 - d3) if d1 - d3 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0], out[1], out[2] = a[0] + abx * t, a[1] + aby * t, a[2] + abz * t
+        out[0], out[1], out[2] = a0 + abx * t, a1 + aby * t, a2 + abz * t
         return 4
-    cpx, cpy, cpz = px - c[0], py - c[1], pz - c[2]
+    cpx, cpy, cpz = px - c0, py - c1, pz - c2
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0 and d5 <= d6:
-        out[0], out[1], out[2] = c[0], c[1], c[2]
+        out[0], out[1], out[2] = c0, c1, c2
         return 3
     vb = d5 * d2 - d1 * d6
     if vb <= 0 and d2 >= 0 and d6 <= 0:
         t = d2 / (d2 - d6) if d2 - d6 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0], out[1], out[2] = a[0] + acx * t, a[1] + acy * t, a[2] + acz * t
+        out[0], out[1], out[2] = a0 + acx * t, a1 + acy * t, a2 + acz * t
         return 6
     va = d3 * d6 - d5 * d4
     e43, e56 = d4 - d3, d5 - d6
     if va <= 0 and e43 >= 0 and e56 >= 0:
         t = e43 / (e43 + e56) if e43 + e56 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0] = b[0] + (c[0] - b[0]) * t
-        out[1] = b[1] + (c[1] - b[1]) * t
-        out[2] = b[2] + (c[2] - b[2]) * t
+        out[0] = b0 + (c0 - b0) * t
+        out[1] = b1 + (c1 - b1) * t
+        out[2] = b2 + (c2 - b2) * t
         return 5
     denom = va + vb + vc
     v = vb / denom if denom != 0 else 0.0
     w = vc / denom if denom != 0 else 0.0
-    out[0], out[1], out[2] = a[0] + abx * v + acx * w, a[1] + aby * v + acy * w, a[2] + abz * v + acz * w
+    out[0], out[1], out[2] = a0 + abx * v + acx * w, a1 + aby * v + acy * w, a2 + abz * v + acz * w
     return 0
 
 
@@ -379,8 +383,7 @@ def nearest_triangles(points, candidates, vertices, faces, feature_normals):
             f = candidates[i, j]
             if f < 0:
                 continue
-            feature = closest_on_triangle(px, py, pz, vertices[faces[f, 0]], vertices[faces[f, 1]],
-                                          vertices[faces[f, 2]], cp)
+            feature = closest_on_triangle(px, py, pz, vertices, faces[f, 0], faces[f, 1], faces[f, 2], cp)
             d2 = (px - cp[0]) ** 2 + (py - cp[1]) ** 2 + (pz - cp[2]) ** 2
             if d2 < best:  # strict: the first of equal candidates wins, as argmin
                 best, best_face, best_feature = d2, f, feature

@@ -808,13 +808,18 @@ class ContactTask(_ResidualTask):
         # (within the penetration margin) come from one pass over their union.
         sel = state["selected"]
         margin = self.params.penetration_margin_m
-        near = np.flatnonzero(state["dist"] < margin)
-        union = np.union1d(sel, near)
+        near_mask = state["dist"] < margin
+        # The sorted union and each member's row in it, by mask and running count
+        # (np.union1d sorts and hashes: several times the cost here).
+        in_union = near_mask.copy()
+        in_union[sel] = True
+        union = np.flatnonzero(in_union)
+        row_of = np.cumsum(in_union) - 1
         rows = self.kinematics.projected_rows(
             configuration.data, self.hand.geom_body[state["column"][union]],
             self.contact.points[state["index"][union]], state["grad"][union])
-        state["near_rows"] = (margin, rows[np.searchsorted(union, near)])
-        return state["sign"][:, None] * rows[np.searchsorted(union, sel)]
+        state["near_rows"] = (margin, rows[row_of[near_mask]])
+        return state["sign"][:, None] * rows[row_of[sel]]
 
     def l_grasp(self, configuration: mink.Configuration) -> float:
         """The paper's L_grasp at this configuration (the contact terms only)."""
