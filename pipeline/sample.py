@@ -22,6 +22,7 @@ so the same inputs and seed give bitwise the same D.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 import time
@@ -275,6 +276,283 @@ def primitive_surface_points(geom_type: int, size: np.ndarray, spacing: float) -
                         f"geoms must be spheres, capsules, boxes, ellipsoids or cylinders")
 
 
+# --------------------------------------------------------------------------------------------
+# Surface cells with a proven radius (the final penetration check).
+#
+# The signed distance to a surface is 1-Lipschitz: every point of a cell whose points all lie
+# within r of its sample p is at least d(p) - r from the other surface. The final check cuts
+# both surfaces -- the hand geoms' and the object's -- into such cells, settles the cells
+# whose sample leaves no room for a point deeper than the bound, and splits the others in
+# two, down to a smallest radius: so the true depth, not only the sampled one, is bounded.
+
+_PLANE, _DISC, _SIDE, _CUBE = range(4)  # chart kinds
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceCharts:
+    """Rectangular parametric charts that together cover the surfaces of a hand's geoms.
+
+    Kinds: ``_PLANE`` (a box face: origin + u e_u + v e_v), ``_DISC`` (a cylinder cap: the
+    plane chart pulled onto the disc of radius R, a projection onto a convex set),
+    ``_SIDE`` (a cylinder or capsule side: angle u, height v) and ``_CUBE`` (a face of the
+    unit cube, projected radially onto the unit sphere and scaled by the semi-axes: spheres,
+    ellipsoids and capsule caps). A cell [u0, u1] x [v0, v1] of a chart has its sample at the
+    image of its centre; :meth:`cell_radius` bounds the distance from the sample to every
+    point of the cell's image.
+
+    Attributes (one row per chart; frames are the geoms' own, points go to body frames with
+    ``geom_pos`` / ``geom_mat``):
+        kind (C,), geom (C,) column into ``geom_ids``, origin (C, 3), axes (C, 3, 3) columns
+        e_u, e_v, e_n, scale (C, 3) semi-axes of ``_CUBE`` charts, radius (C,) R of ``_DISC``
+        and ``_SIDE`` charts, lower (C, 2) and upper (C, 2) parameter ranges, geom_pos (C, 3),
+        geom_mat (C, 3, 3).
+    """
+
+    kind: np.ndarray
+    geom: np.ndarray
+    origin: np.ndarray
+    axes: np.ndarray
+    scale: np.ndarray
+    radius: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    geom_pos: np.ndarray
+    geom_mat: np.ndarray
+
+    @classmethod
+    def from_geoms(cls, model: mujoco.MjModel, geom_ids: np.ndarray) -> "SurfaceCharts":
+        rows = []
+        eye = np.eye(3)
+
+        def add(kind, column, origin, axes, lower, upper, scale=(0.0, 0.0, 0.0), radius=0.0):
+            rows.append((kind, column, np.asarray(origin, float), np.column_stack(axes), np.asarray(scale, float),
+                         float(radius), np.asarray(lower, float), np.asarray(upper, float)))
+
+        def cube(column, centre, scale, half=0):  # half: +1 / -1 for the z >= 0 / z <= 0 half
+            for axis in range(3):
+                u, v = [a for a in range(3) if a != axis]
+                for sign in (-1.0, 1.0):
+                    if half and axis == 2 and sign != half:
+                        continue
+                    lo_v, hi_v = (-1.0, 1.0) if not half or v != 2 else ((0.0, 1.0) if half > 0 else (-1.0, 0.0))
+                    add(_CUBE, column, centre, (eye[u], eye[v], sign * eye[axis]), (-1.0, lo_v), (1.0, hi_v),
+                        scale=scale)
+
+        for column, g in enumerate(geom_ids):
+            kind, size = int(model.geom_type[g]), model.geom_size[g]
+            if kind == mujoco.mjtGeom.mjGEOM_BOX:
+                for axis in range(3):
+                    u, v = [a for a in range(3) if a != axis]
+                    for sign in (-1.0, 1.0):
+                        add(_PLANE, column, sign * size[axis] * eye[axis], (eye[u], eye[v], sign * eye[axis]),
+                            (-size[u], -size[v]), (size[u], size[v]))
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                cube(column, np.zeros(3), np.full(3, size[0]))
+            elif kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+                cube(column, np.zeros(3), size[:3])
+            elif kind in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
+                r, h = size[0], size[1]
+                add(_SIDE, column, np.zeros(3), (eye[0], eye[1], eye[2]), (0.0, -h), (2.0 * math.pi, h), radius=r)
+                for sign in (-1.0, 1.0):
+                    if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                        cube(column, sign * h * eye[2], np.full(3, r), half=int(sign))
+                    else:
+                        add(_DISC, column, sign * h * eye[2], (eye[0], eye[1], sign * eye[2]), (-r, -r), (r, r),
+                            radius=r)
+            else:
+                raise HandCardError(f"geom type {mujoco.mjtGeom(kind).name} is not a primitive; hand collision "
+                                    f"geoms must be spheres, capsules, boxes, ellipsoids or cylinders")
+        kind, column, origin, axes, scale, radius, lower, upper = (np.array(x) for x in zip(*rows))
+        ids = np.asarray(geom_ids)[column]
+        return cls(kind.astype(int), column.astype(int), origin, axes, scale, radius, lower, upper,
+                   model.geom_pos[ids].copy(), _quat_to_mat(model.geom_quat[ids]))
+
+    def metric_sides(self, chart: np.ndarray, du: np.ndarray, dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lengths in metres that parameter steps du, dv stand for (at most)."""
+        kind = self.kind[chart]
+        unit = np.where(kind == _CUBE, self.scale[chart].max(axis=1), 1.0)
+        return np.where(kind == _SIDE, self.radius[chart] * du, unit * du), unit * dv
+
+    def cell_radius(self, chart: np.ndarray, du: np.ndarray, dv: np.ndarray) -> np.ndarray:
+        """(N,) bound on the distance from a cell's sample to any point of the cell, metres."""
+        kind = self.kind[chart]
+        side = np.hypot(2.0 * self.radius[chart] * np.sin(np.minimum(du, 2.0 * math.pi) / 4.0), 0.5 * dv)
+        flat = 0.5 * np.hypot(du, dv) * np.where(kind == _CUBE, self.scale[chart].max(axis=1), 1.0)
+        return np.where(kind == _SIDE, side, flat)
+
+    def sample(self, chart: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N, 3) body-frame points at parameters (u, v) of the charts ``chart``."""
+        kind, origin, axes = self.kind[chart], self.origin[chart], self.axes[chart]
+        e_u, e_v, e_n = axes[:, :, 0], axes[:, :, 1], axes[:, :, 2]
+        r = self.radius[chart][:, None]
+        planar = np.column_stack([u, v])
+        pull = np.where(kind == _DISC, np.minimum(1.0, self.radius[chart] / np.maximum(np.hypot(u, v), 1e-300)), 1.0)
+        planar = planar * pull[:, None]
+        local = origin + planar[:, :1] * e_u + planar[:, 1:] * e_v
+        side = origin + r * (np.cos(u)[:, None] * e_u + np.sin(u)[:, None] * e_v) + v[:, None] * e_n
+        q = e_n + u[:, None] * e_u + v[:, None] * e_v
+        cube = origin + self.scale[chart] * q / np.linalg.norm(q, axis=1, keepdims=True)
+        local = np.where((kind == _SIDE)[:, None], side, np.where((kind == _CUBE)[:, None], cube, local))
+        return self.geom_pos[chart] + np.einsum("nij,nj->ni", self.geom_mat[chart], local)
+
+    def initial_cells(self, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each chart cut into cells whose metric sides are at most ``spacing``.
+
+        Returns:
+            chart (N,), u0 (N,), u1 (N,), v0 (N,), v1 (N,).
+        """
+        span = self.upper - self.lower
+        su, sv = self.metric_sides(np.arange(len(self.kind)), span[:, 0], span[:, 1])
+        nu = np.maximum(1, np.ceil(su / spacing - 1e-9)).astype(int)
+        nv = np.maximum(1, np.ceil(sv / spacing - 1e-9)).astype(int)
+        counts = nu * nv
+        chart = np.repeat(np.arange(len(self.kind)), counts)
+        cell = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        iu, iv = cell // nv[chart], cell % nv[chart]
+        du, dv = span[chart, 0] / nu[chart], span[chart, 1] / nv[chart]
+        u0, v0 = self.lower[chart, 0] + iu * du, self.lower[chart, 1] + iv * dv
+        return chart, u0, u0 + du, v0, v0 + dv
+
+    def split(self, chart, u0, u1, v0, v1):
+        """Each cell cut in two across its longer metric side; returns the children (2N,)."""
+        su, sv = self.metric_sides(chart, u1 - u0, v1 - v0)
+        across_u = su >= sv
+        um, vm = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
+        first = (chart, u0, np.where(across_u, um, u1), v0, np.where(across_u, v1, vm))
+        second = (chart, np.where(across_u, um, u0), u1, np.where(across_u, v0, vm), v1)
+        return tuple(np.concatenate([a, b]) for a, b in zip(first, second))
+
+
+def mesh_lattice_points(mesh: Any, spacing: float) -> tuple[np.ndarray, float]:
+    """Points covering a triangle mesh's surface to a proven radius (at most ``spacing / sqrt(2)``).
+
+    Well-shaped triangles are cut into n x n similar sub-triangles (n = longest edge over
+    ``spacing``, rounded up) and give their corners: a point of a triangle lies within
+    (longest edge) / sqrt(3) of one of its corners. Skinny triangles (height below half the
+    longest edge, where that would waste points) get the centres of a grid's cells over their
+    bounding rectangle in their plane, each moved to its closest point on the triangle: every
+    triangle point is within half a cell diagonal of a centre, and projecting onto a convex
+    set never lengthens that distance.
+
+    Args:
+        mesh: a ``trimesh.Trimesh``.
+        spacing: the target point spacing, metres.
+
+    Returns:
+        (P, 3) points, metres, and the covering radius, metres.
+    """
+    from pipeline.sdf import closest_point_on_triangles
+
+    tri = np.asarray(mesh.triangles, dtype=float)
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)  # edge k: corner k-1 -> k
+    longest = edges.max(axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    skinny = 2.0 * area / np.maximum(longest, 1e-300) < 0.5 * longest
+    chunks, cover = [], 0.0
+    cuts = np.maximum(1, np.ceil(longest / spacing - 1e-9)).astype(int)
+    for n in np.unique(cuts[~skinny]):
+        i, j = (g.ravel() for g in np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"))
+        inside = i + j <= n
+        i, j = i[inside] / n, j[inside] / n
+        faces = tri[~skinny & (cuts == n)]
+        chunks.append((faces[:, None, 0] + i[None, :, None] * (faces[:, None, 1] - faces[:, None, 0])
+                       + j[None, :, None] * (faces[:, None, 2] - faces[:, None, 0])).reshape(-1, 3))
+        cover = max(cover, float(np.max(longest[~skinny & (cuts == n)])) / n / math.sqrt(3.0))
+    if skinny.any():
+        t = tri[skinny]
+        k = np.argmax(edges[skinny], axis=1)  # the longest edge runs from corner k-1 to corner k
+        rows = np.arange(len(t))
+        a, b, c = t[rows, (k - 1) % 3], t[rows, k], t[rows, (k + 1) % 3]
+        length = np.linalg.norm(b - a, axis=1)
+        e1 = (b - a) / length[:, None]
+        offset = (c - a) - np.einsum("fi,fi->f", c - a, e1)[:, None] * e1
+        h = np.linalg.norm(offset, axis=1)
+        e2 = offset / np.maximum(h, 1e-300)[:, None]
+        # One node at the centre of each grid cell: within half a cell diagonal of the cell.
+        nu = np.maximum(1, np.ceil(length / spacing - 1e-9).astype(int))
+        nv = np.maximum(1, np.ceil(h / spacing - 1e-9).astype(int))
+        du, dv = length / nu, h / nv
+        cover = max(cover, float(np.max(0.5 * np.hypot(du, dv))))
+        counts = nu * nv
+        face = np.repeat(rows, counts)
+        node = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        iu, iv = node // nv[face] + 0.5, node % nv[face] + 0.5
+        grid = a[face] + (iu * du[face])[:, None] * e1[face] + (iv * dv[face])[:, None] * e2[face]
+        chunks.append(closest_point_on_triangles(grid, a[face], b[face], c[face])[0])
+    return np.concatenate(chunks), cover
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCover:
+    """Object surface points at one spacing with their proven covering radius, and a KD-tree.
+
+    Attributes:
+        points: (P, 3) points, metres; radius: every surface point is this close to one of them.
+    """
+
+    points: np.ndarray
+    radius: float
+    tree: Any
+    cache: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def of_mesh(cls, mesh: Any, spacing: float) -> "PointCover":
+        from scipy.spatial import cKDTree
+
+        points, radius = mesh_lattice_points(mesh, spacing)
+        return cls(points, radius, cKDTree(points))
+
+    def refine(self, finer: "PointCover", rows: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The finer points around some of these points, per row (here grasp x geom).
+
+        A surface point within this cover's radius of point p has a finer point within the
+        finer radius, so within the sum of both radii of p: those are returned for p.
+
+        Args:
+            finer: the next cover of the same surface.
+            rows: (N,) row of each (row, point) pair; index: (N,) point index here.
+
+        Returns:
+            rows (N',) and index (N',) into ``finer.points``: unique (row, point) pairs.
+        """
+        if rows.size == 0:
+            return rows, index
+        start, count, data = self._children(finer, np.unique(index))
+        per_pair = count[index]
+        offset = np.arange(int(per_pair.sum())) - np.repeat(np.cumsum(per_pair) - per_pair, per_pair)
+        child = data[np.repeat(start[index], per_pair) + offset]
+        key = _unique_integers(np.repeat(rows.astype(np.int64), per_pair) * len(finer.points) + child)
+        return key // len(finer.points), key % len(finer.points)
+
+    def _children(self, finer: "PointCover", parents: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Children lists of the points ``parents`` (see :meth:`refine`), found once and kept:
+        start (P,) and count (P,) per point (-1 / 0 where not asked yet) and the concatenated
+        children (indices into ``finer.points``)."""
+        cache = self.cache.setdefault(id(finer), {"start": np.full(len(self.points), -1),
+                                                  "count": np.zeros(len(self.points), dtype=int),
+                                                  "data": np.zeros(0, dtype=int)})
+        new = parents[cache["start"][parents] < 0]
+        if new.size:
+            reach, size = self.radius + finer.radius + 1e-9, len(finer.points)
+            # k nearest within the reach, k doubled for the points whose k are all within it.
+            k, todo = 32, np.arange(len(new))
+            child = np.full((len(new), 0), size)
+            while todo.size:
+                k = min(k, size)
+                _, found = finer.tree.query(self.points[new[todo]], k=k, distance_upper_bound=reach)
+                found = found.reshape(len(todo), -1)
+                child = np.pad(child, ((0, 0), (0, max(0, k - child.shape[1]))), constant_values=size)
+                child[todo, :k] = found
+                todo = todo[found[:, -1] < size] if k < size else todo[:0]
+                k *= 2
+            valid = child < size
+            counts = valid.sum(axis=1)
+            cache["start"][new] = len(cache["data"]) + np.cumsum(counts) - counts
+            cache["count"][new] = counts
+            cache["data"] = np.concatenate([cache["data"], child[valid]])
+        return cache["start"], cache["count"], cache["data"]
+
+
 @dataclasses.dataclass(frozen=True)
 class HandPoints:
     """Surface points of the hand's collision geoms, in groups (one per geom, or patches of it).
@@ -290,6 +568,8 @@ class HandPoints:
     centre: np.ndarray
     radius: np.ndarray
     local: tuple[np.ndarray, ...]
+    index: tuple[np.ndarray, ...] = ()
+    """Optional: one (P_g,) array per group, its points' indices (cells of the final check)."""
 
     @classmethod
     def from_geoms(cls, model: mujoco.MjModel, kin: HandKinematics, geom_ids: np.ndarray,
@@ -323,6 +603,28 @@ class HandPoints:
                 centres.append(centre)
                 radii.append(float(np.linalg.norm(members - centre, axis=1).max()))
         return cls(np.array(bodies_of, dtype=int), np.array(centres), np.array(radii), tuple(groups))
+
+    @classmethod
+    def from_samples(cls, points: np.ndarray, geom: np.ndarray, geom_body: np.ndarray,
+                     patch_m: float) -> "HandPoints":
+        """Body-frame points (P, 3) on the geom columns ``geom`` (P,), split into patches of side
+        ``patch_m`` per geom, each group with the indices of its points (``index``)."""
+        groups, index, bodies_of, centres, radii = [], [], [], [], []
+        for g in np.unique(geom):
+            members = np.flatnonzero(geom == g)
+            _, patch = np.unique(np.floor(points[members] / patch_m).astype(np.int64), axis=0,
+                                 return_inverse=True)
+            patch = patch.reshape(-1)
+            for k in range(int(patch.max()) + 1):
+                idx = members[patch == k]
+                centre = 0.5 * (points[idx].min(axis=0) + points[idx].max(axis=0))
+                groups.append(points[idx])
+                index.append(idx)
+                bodies_of.append(int(geom_body[g]))
+                centres.append(centre)
+                radii.append(float(np.linalg.norm(points[idx] - centre, axis=1).max()))
+        return cls(np.array(bodies_of, dtype=int), np.array(centres), np.array(radii), tuple(groups),
+                   tuple(index))
 
     @property
     def count(self) -> int:
@@ -488,26 +790,30 @@ class GraspSampler:
         self.body_backoff_dofs = own & (np.asarray(hand.closing_dofs) != 0)
 
         geoms = np.asarray(hand.collision_geom_ids, dtype=int)
-        self.coarse = HandPoints.from_geoms(model, self.kin, geoms, params.coarse_point_spacing_m)
-        self.dense = HandPoints.from_geoms(model, self.kin, geoms, params.dense_point_spacing_m,
-                                           patch_m=params.point_patch_m)
-        closing_bodies = np.flatnonzero(drives[:, self.closing_dofs != 0].any(axis=1))
-        self.closing_points = HandPoints.from_geoms(model, self.kin, geoms, params.close_point_spacing_m,
-                                                    bodies=closing_bodies, patch_m=params.point_patch_m)
-        # Object surface points, to find object features poking into hand geoms between the
-        # hand's own surface points (a cube edge into a palm face).
-        from scipy.spatial import cKDTree
-
-        area = float(obj.mesh.area)
-        count = int(np.clip(area / params.object_point_spacing_m**2, 1000, 50_000))
-        self.object_points, _ = sample_surface(obj.mesh, count, np.random.default_rng(0))
-        self.object_tree = cKDTree(self.object_points)
         from pipeline.geometry import check_primitive_geoms, geom_bounding_radius
 
         self.geom_ids = check_primitive_geoms(model, geoms)
+        self.geom_body = self.kin.body_index[model.geom_bodyid[self.geom_ids]]
+        self.coarse = HandPoints.from_geoms(model, self.kin, geoms, params.coarse_point_spacing_m)
+        closing_bodies = np.flatnonzero(drives[:, self.closing_dofs != 0].any(axis=1))
+        self.closing_points = HandPoints.from_geoms(model, self.kin, geoms, params.close_point_spacing_m,
+                                                    bodies=closing_bodies, patch_m=params.point_patch_m)
+        # The final check's cells: the hand geoms' surfaces (their samples are the dense points)
+        # and the object's surface (object features poking into a hand geom between the hand's
+        # own points: a cube edge into a palm face).
+        from scipy.spatial import cKDTree
+
+        self.charts = SurfaceCharts.from_geoms(model, self.geom_ids)
+        self.hand_cells = self.charts.initial_cells(params.dense_point_spacing_m)
+        chart, u0, u1, v0, v1 = self.hand_cells
+        self.hand_cell_points = self.charts.sample(chart, 0.5 * (u0 + u1), 0.5 * (v0 + v1))
+        self.hand_cell_radius = self.charts.cell_radius(chart, u1 - u0, v1 - v0)
+        self.dense = HandPoints.from_samples(self.hand_cell_points, self.charts.geom[chart], self.geom_body,
+                                             params.point_patch_m)
+        self.object_covers = [PointCover.of_mesh(obj.mesh, s)
+                              for s in (params.object_point_spacing_m, *params.object_refine_spacings_m)]
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
         self.geom_half_extent = _geom_half_extents(model, self.geom_ids)
-        self.geom_body = self.kin.body_index[model.geom_bodyid[self.geom_ids]]
         self.geom_local_mat = _quat_to_mat(model.geom_quat[self.geom_ids])
         self.ball_column, self.ball_centre, self.ball_radius = _covering_balls(
             self.geom_half_extent, self.geom_radius)
@@ -820,16 +1126,15 @@ class GraspSampler:
                 pairs.append((b1, b2))
         return pairs
 
-    def hand_checks(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Self-collision (MuJoCo's collision detection) and object-into-hand depth per body.
+    def hand_checks(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Self-collision of hand configurations (MuJoCo's collision detection).
 
         Args:
             qpos: (M, nq) hand configurations.
 
         Returns:
             hit (M,): True where bodies of the hand overlap deeper than ``self_collision_depth_m``;
-            involved (M, K): the DOFs driving those bodies; depth (M, nb): the deepest object
-            surface sample inside each body's geoms (:meth:`object_depth`), metres.
+            involved (M, K): the DOFs driving those bodies.
         """
         model = self.hand.model
         data = mujoco.MjData(model)
@@ -837,13 +1142,10 @@ class GraspSampler:
         collides[self.geom_ids] = True
         hit = np.zeros(len(qpos), dtype=bool)
         involved = np.zeros((len(qpos), self.body_drives.shape[1]), dtype=bool)
-        geom_pos = np.empty((len(qpos), len(self.geom_ids), 3))
-        geom_mat = np.empty((len(qpos), len(self.geom_ids), 9))
         for i, q in enumerate(qpos):  # MuJoCo's collision detection runs one configuration at a time
             data.qpos[:] = q
             mujoco.mj_kinematics(model, data)
             mujoco.mj_collision(model, data)
-            geom_pos[i], geom_mat[i] = data.geom_xpos[self.geom_ids], data.geom_xmat[self.geom_ids]
             if data.ncon == 0:
                 continue
             contact = data.contact[: data.ncon]
@@ -854,81 +1156,208 @@ class GraspSampler:
                 if (min(a, b), max(a, b)) not in self.structural_pairs:
                     hit[i] = True
                     involved[i] |= self.body_drives[self.kin.body_index[a]] | self.body_drives[self.kin.body_index[b]]
-        return hit, involved, self.object_depth(geom_pos, geom_mat)
+        return hit, involved
 
-    def fixed_bodies_too_deep(self, palm_pos: np.ndarray, palm_mat: np.ndarray,
-                              dofs: np.ndarray) -> np.ndarray:
-        """(M,) True where a body that no DOF moves (the palm) is deeper in the object than the
-        final check allows: auto-close and the retries cannot change that, so such a state is
-        rejected before them. Same measurements as the final check (dense hand points and
-        object samples), on the fixed bodies only."""
-        limit = self.params.max_penetration_m - self.params.check_margin_m
-        fixed = ~self.body_drives.any(axis=1)  # (nb,)
-        xpos, xmat = self.kin.forward(palm_pos, palm_mat, self.hand.joints_from_dofs(dofs))
-        clearance = self.body_clearance(xpos, xmat, self.dense, bodies=np.broadcast_to(fixed, xpos.shape[:2]))
-        columns = np.flatnonzero(fixed[self.geom_body])
-        body_mat = xmat[:, self.geom_body[columns]]  # (M, G', 3, 3)
-        geom_pos = np.zeros((len(xpos), len(self.geom_ids), 3))
-        geom_mat = np.zeros((len(xpos), len(self.geom_ids), 9))
-        geom_pos[:, columns] = xpos[:, self.geom_body[columns]] + np.einsum(
-            "mgij,gj->mgi", body_mat, self.hand.model.geom_pos[self.geom_ids[columns]])
-        geom_mat[:, columns] = (body_mat @ self.geom_local_mat[columns]).reshape(len(xpos), -1, 9)
-        depth = self.object_depth(geom_pos, geom_mat, columns)
-        return ((clearance < -limit) | (depth > limit))[:, fixed].any(axis=1)
+    def penetration_check(self, xpos: np.ndarray, xmat: np.ndarray, bodies: np.ndarray | None = None,
+                          certify: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The final check: per body, is the hand provably no deeper than ``max_penetration_m``?
 
-    def object_depth(self, geom_pos: np.ndarray, geom_mat: np.ndarray,
-                     columns: np.ndarray | None = None) -> np.ndarray:
-        """Deepest object surface sample inside each body's collision geoms.
+        Both ways: the hand's geom surfaces inside the object (:meth:`hand_certificate`) and the
+        object's surface inside the hand's geoms (:meth:`object_certificate`). A body passes
+        only when every covering cell is shown shallow enough, so the true depth of a passing
+        body -- not only its sampled depth -- is within the bound.
 
         Args:
-            geom_pos: (M, G, 3) and geom_mat: (M, G, 9) world poses of the geoms ``geom_ids``.
-            columns: optional indices into ``geom_ids`` of the geoms to measure (the others
-                count as empty).
+            xpos, xmat: (M, nb, 3) and (M, nb, 3, 3) body poses from ``HandKinematics.forward``.
+            bodies: optional (nb,) or (M, nb) mask of the bodies to check (the others pass,
+                depth 0, clearance capped).
+            certify: False measures the dense points and the coarsest object points only
+                (no refinement): ``too_deep`` then marks the bodies whose *sampled* depth
+                exceeds the bound -- certainly too deep, while the others are not yet shown
+                shallow (the cheap test for back-offs and the palm pre-check).
 
         Returns:
-            (M, nb) metres, 0 where no sample is inside (order ``HandKinematics.body_ids``).
+            clearance (M, nb): smallest distance of each body's dense points to the object
+            (capped at ``clearance_cap``; see :meth:`body_clearance`); too_deep (M, nb): True
+            where the depth could exceed the bound; depth (M, nb): deepest sampled point, metres.
         """
-        from pipeline.geometry import pair_signed_distance
+        mask = None if bodies is None else np.broadcast_to(bodies, xpos.shape[:2])
+        clearance, hand_deep, hand_depth = self.hand_certificate(xpos, xmat, mask, certify)
+        columns = None if bodies is None else np.flatnonzero(mask.any(axis=0)[self.geom_body])
+        object_deep, object_depth = self.object_certificate(xpos, xmat, columns, certify, mask)
+        return clearance, hand_deep | object_deep, np.maximum(hand_depth, object_depth)
 
+    def hand_certificate(self, xpos: np.ndarray, xmat: np.ndarray, bodies: np.ndarray | None = None,
+                         certify: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hand geom surfaces inside the object, bounded through cells of the geoms' charts.
+
+        The cells' samples are the dense points; those in patches near the object are
+        measured. A cell of radius r whose sample p is at distance d(p) is settled when
+        d(p) - r >= -max_penetration_m; the others are split in two and measured again, down
+        to ``min_cell_radius_m``, where an unsettled cell marks its body too deep.
+
+        Returns:
+            clearance (M, nb), too_deep (M, nb), depth (M, nb) as in :meth:`penetration_check`.
+        """
+        batch, nb = xpos.shape[:2]
+        limit, smallest = self.params.max_penetration_m, self.params.min_cell_radius_m
+        clearance = np.full((batch, nb), self.clearance_cap)
+        too_deep = np.zeros((batch, nb), dtype=bool)
+        depth = np.zeros((batch, nb))
+        rows, index = self._near_points(xpos, xmat, self.dense, bodies)
+        cells = tuple(a[index] for a in self.hand_cells)
+        local, radius = self.hand_cell_points[index], self.hand_cell_radius[index]
+        first = True
+        while rows.size:
+            body = self.geom_body[self.charts.geom[cells[0]]]
+            world = xpos[rows, body] + np.einsum("pij,pj->pi", xmat[rows, body], local)
+            dist = self._distance_lower_bound(world)
+            if first:
+                np.minimum.at(clearance, (rows, body), np.minimum(dist, self.clearance_cap))
+                first = False
+            np.maximum.at(depth, (rows, body), -dist)
+            unsettled = dist - radius < -limit
+            # Sampled deeper than the bound, or unsettled at the smallest cells: too deep.
+            final = unsettled & ((radius <= smallest) | (dist < -limit))
+            too_deep[rows[final], body[final]] = True
+            if not certify:
+                break
+            keep = unsettled & ~final & ~too_deep[rows, body]
+            rows = np.concatenate([rows[keep], rows[keep]])
+            cells = self.charts.split(*(a[keep] for a in cells))
+            chart, u0, u1, v0, v1 = cells
+            local = self.charts.sample(chart, 0.5 * (u0 + u1), 0.5 * (v0 + v1))
+            radius = self.charts.cell_radius(chart, u1 - u0, v1 - v0)
+        return clearance, too_deep, np.maximum(depth, 0.0)
+
+    def _near_points(self, xpos: np.ndarray, xmat: np.ndarray, points: HandPoints,
+                     bodies: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(row, level-0 index) of the points of ``points`` (made by ``HandPoints.from_level``)
+        in patches near the object: a patch whose bounding sphere is farther than
+        ``clearance_cap`` (far beyond any covering radius) holds no point that needs measuring."""
+        batch = len(xpos)
+        centres = xpos[:, points.body_index] + np.einsum("bgij,gj->bgi", xmat[:, points.body_index], points.centre)
+        centre_dist = self._distance_lower_bound(centres.reshape(-1, 3), exact_band=False).reshape(batch, -1)
+        close = centre_dist < points.radius + self.clearance_cap  # (B, G)
+        if bodies is not None:
+            close &= bodies[:, points.body_index]
+        rows, group = np.nonzero(close)
+        sizes = np.array([len(i) for i in points.index])[group]
+        flat = np.concatenate(points.index)
+        starts = (np.cumsum([len(i) for i in points.index]) - [len(i) for i in points.index])[group]
+        offset = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        return np.repeat(rows, sizes), flat[np.repeat(starts, sizes) + offset]
+
+    def object_certificate(self, xpos: np.ndarray, xmat: np.ndarray, columns: np.ndarray | None = None,
+                           certify: bool = True, bodies: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Object surface inside the hand's geoms, bounded through ``object_covers``.
+
+        The coarsest object points near each geom (its covering balls and local bounding box
+        grown by the margin below) are measured with the geom's exact signed distance. A
+        point p settles the surface within the cover's radius r when sdf_geom(p) - r >=
+        -max_penetration_m; around the others the next cover's points are measured; at the
+        finest cover an unsettled point marks the geom's body too deep.
+
+        Args:
+            xpos, xmat: body poses from ``HandKinematics.forward``.
+            columns: optional indices into ``geom_ids`` of the geoms to check.
+            certify: False: the coarsest points only (see :meth:`penetration_check`).
+            bodies: optional (M, nb) mask: the (grasp, body) pairs to check.
+
+        Returns:
+            too_deep (M, nb) and depth (M, nb): deepest sampled object point inside each
+            body's geoms, metres (0 where none is inside).
+        """
         columns = np.arange(len(self.geom_ids)) if columns is None else np.asarray(columns, dtype=int)
-        geom_pos, geom_mat = geom_pos[:, columns], geom_mat[:, columns]
-        grasps, count = len(geom_pos), len(columns)
-        depth = np.zeros((grasps, len(self.kin.body_ids)))
+        grasps, count, nb = len(xpos), len(columns), xpos.shape[1]
+        too_deep = np.zeros((grasps, nb), dtype=bool)
+        depth = np.zeros((grasps, nb))
         if grasps == 0 or count == 0:
-            return depth
-        # Object points against the geoms of every grasp at once: (grasp, geom) pairs whose
-        # covering balls hold object points; the pair distances see the grasps' geom poses
-        # through one stacked view (geom k of grasp i at row i * count + k).
+            return too_deep, depth
+        limit = self.params.max_penetration_m
+        body = self.geom_body[columns]
+        body_mat = xmat[:, body]  # (M, G, 3, 3)
+        geom_pos = xpos[:, body] + np.einsum("mgij,gj->mgi", body_mat, self.hand.model.geom_pos[self.geom_ids[columns]])
+        geom_mat = body_mat @ self.geom_local_mat[columns]
+        # Points that may be unsettled: within the margin of a geom, found through the geom's
+        # grown covering balls (geom k of grasp i at row i * count + k).
+        cover = self.object_covers[0]
+        margin = max(0.0, cover.radius - limit) if certify else 0.0
         position_of = np.full(len(self.geom_ids), -1)
         position_of[columns] = np.arange(count)
         balls = np.flatnonzero(position_of[self.ball_column] >= 0)
         ball_geom = position_of[self.ball_column[balls]]  # (S,) index into columns
-        ball_rot = geom_mat.reshape(grasps, count, 3, 3)[:, ball_geom]  # (M, S, 3, 3)
-        centres = geom_pos[:, ball_geom] + np.einsum("msij,sj->msi", ball_rot, self.ball_centre[balls])
-        reach = np.broadcast_to(self.ball_radius[balls] + 1e-6, (grasps, len(balls))).reshape(-1)
-        hits = self.object_tree.query_ball_point(centres.reshape(-1, 3), reach)
-        sizes = np.array([len(h) for h in hits], dtype=int)
-        if sizes.sum() == 0:
-            return depth
-        ball_rows = np.repeat(np.arange(len(sizes)), sizes)  # grasp * S + ball
+        centres = geom_pos[:, ball_geom] + np.einsum("msij,sj->msi", geom_mat[:, ball_geom], self.ball_centre[balls])
+        reach = np.broadcast_to(self.ball_radius[balls] + margin + 1e-6, (grasps, len(balls))).reshape(-1)
+        # Balls far from the object (by the grid, whose error is far below the clearance cap)
+        # hold no object point: not queried.
+        queried = np.flatnonzero(self._distance_lower_bound(centres.reshape(-1, 3), exact_band=False)
+                                 < reach + self.clearance_cap)
+        hits = cover.tree.query_ball_point(centres.reshape(-1, 3)[queried], reach[queried])
+        sizes = np.fromiter((len(h) for h in hits), dtype=int, count=len(hits))
+        ball_rows = np.repeat(queried, sizes)  # grasp * S + ball
         rows = (ball_rows // len(balls)) * count + ball_geom[ball_rows % len(balls)]
-        points = self.object_points[np.concatenate([np.asarray(h, dtype=int) for h in hits if len(h)])]
-        # Only points inside a geom's local bounding box can be inside the geom (the others
-        # are outside it, and a grasp without any point inside has depth 0).
-        rot = geom_mat.reshape(-1, 3, 3)[rows]
-        local = np.einsum("pji,pj->pi", rot, points - geom_pos.reshape(-1, 3)[rows])
-        inside_box = np.all(np.abs(local) <= self.geom_half_extent[columns][rows % count], axis=1)
-        rows, points = rows[inside_box], points[inside_box]
-        if rows.size == 0:
-            return depth
-        model = self.hand.model
-        ids = self.geom_ids[columns]
-        stacked_model = _StackedGeoms(np.tile(model.geom_type[ids], grasps), np.tile(model.geom_size[ids], (grasps, 1)))
-        stacked_data = _StackedPoses(geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 9))
-        dist, _ = pair_signed_distance(stacked_model, stacked_data, rows, points)
-        deepest = np.full(depth.shape, np.inf)
-        np.minimum.at(deepest, (rows // count, self.geom_body[columns][rows % count]), dist)
-        return np.where(deepest < 0.0, -deepest, 0.0)
+        index = np.fromiter(itertools.chain.from_iterable(hits), dtype=int, count=int(sizes.sum()))
+        flat_pos, flat_mat = geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 3, 3)
+        # Outside a geom's local bounding box grown by the margin: farther than the margin.
+        local = np.einsum("pji,pj->pi", flat_mat[rows], cover.points[index] - flat_pos[rows])
+        near = np.all(np.abs(local) <= self.geom_half_extent[columns][rows % count] + margin, axis=1)
+        if bodies is not None:
+            near &= bodies[rows // count, body[rows % count]]
+        rows, index = rows[near], index[near]
+        if rows.size:  # overlapping balls find some points twice
+            key = _unique_integers(rows.astype(np.int64) * len(cover.points) + index)
+            rows, index = key // len(cover.points), key % len(cover.points)
+        model, ids = self.hand.model, self.geom_ids[columns]
+        for level, cover in enumerate(self.object_covers):
+            if rows.size == 0:
+                break
+            dist = _geom_pair_distance(model, ids, flat_pos, flat_mat, rows, cover.points[index])
+            owner = (rows // count, body[rows % count])
+            np.maximum.at(depth, owner, -dist)
+            unsettled = dist - cover.radius < -limit
+            last = level == len(self.object_covers) - 1
+            # Sampled deeper than the bound, or unsettled at the finest cover: too deep.
+            final = (unsettled & last) | (dist < -limit)
+            too_deep[owner[0][final], owner[1][final]] = True
+            if not certify or last:
+                break
+            keep = unsettled & ~too_deep[owner]
+            rows, index = cover.refine(self.object_covers[level + 1], rows[keep], index[keep])
+        return too_deep, np.maximum(depth, 0.0)
+
+    def fixed_bodies_too_deep(self, palm_pos: np.ndarray, palm_mat: np.ndarray,
+                              dofs: np.ndarray) -> np.ndarray:
+        """(M,) True where a body that no DOF moves (the palm) could be deeper in the object than
+        the bound: auto-close and the retries cannot change that, so such a state is rejected
+        before them. The uncertified test of :meth:`penetration_check` on the fixed bodies: a
+        sampled depth beyond the bound is certainly too deep (the final check certifies the rest)."""
+        fixed = ~self.body_drives.any(axis=1)  # (nb,)
+        xpos, xmat = self.kin.forward(palm_pos, palm_mat, self.hand.joints_from_dofs(dofs))
+        return self.penetration_check(xpos, xmat, fixed, certify=False)[1].any(axis=1)
+
+
+def _geom_pair_distance(model: mujoco.MjModel, ids: np.ndarray, flat_pos: np.ndarray, flat_mat: np.ndarray,
+                        rows: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P,) exact signed distance of each point to geom ``ids[row % G]`` posed at ``flat_pos[row]``,
+    ``flat_mat[row]`` (geoms stacked over grasps: row = grasp * G + geom)."""
+    from pipeline.geometry import pair_signed_distance
+
+    if rows.size == 0:
+        return np.zeros(0)
+    count = len(ids)
+    used, local_rows = np.unique(rows, return_inverse=True)
+    stacked_model = _StackedGeoms(model.geom_type[ids][used % count], model.geom_size[ids][used % count])
+    stacked_data = _StackedPoses(flat_pos[used], flat_mat[used].reshape(-1, 9))
+    return pair_signed_distance(stacked_model, stacked_data, local_rows.reshape(-1), points)[0]
+
+
+def _unique_integers(keys: np.ndarray) -> np.ndarray:
+    """Sorted unique values of an int64 array (a sort and a mask: faster here than np.unique)."""
+    keys = np.sort(keys)
+    keep = np.ones(len(keys), dtype=bool)
+    keep[1:] = keys[1:] != keys[:-1]
+    return keys[keep]
 
 
 def _covering_balls(half_extent: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1074,65 +1503,50 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
     # Links that collide with the hand move the DOFs driving them half way towards the open
     # hand (free of self-collision), a few times; what still collides is rejected below.
     open_dofs = np.asarray(hand.open_dofs(), dtype=float)
-    self_hit, involved, object_depth = sampler.hand_checks(
-        hand.qpos(palm_pos, palm_quat, hand.joints_from_dofs(dofs)))
+    self_hit, involved = sampler.hand_checks(hand.qpos(palm_pos, palm_quat, hand.joints_from_dofs(dofs)))
     for _ in range(params.self_collision_retries):
         rows = np.flatnonzero(self_hit)
         if rows.size == 0:
             break
         dofs[rows] = np.where(involved[rows], 0.5 * (dofs[rows] + open_dofs), dofs[rows])
-        self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
+        self_hit[rows], involved[rows] = sampler.hand_checks(
             hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
 
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, hand.joints_from_dofs(dofs))
-    clearance = sampler.body_clearance(xpos, xmat, sampler.dense)  # (M, bodies)
+    clearance, deep, depth = sampler.penetration_check(xpos, xmat)  # (M, bodies) each
 
-    # Auto-close measures coarser points than the final check, so a link can end up a little
-    # deeper than allowed; its nearest closing DOFs open by a small step, a few times, and the
-    # final check runs again on those grasps (the bound itself is unchanged).
-    limit = params.max_penetration_m - params.check_margin_m
+    # Auto-close measures coarser points than the final check, so a link can end up deeper
+    # than the bound; its nearest closing DOFs open by a small step, a few times, while the
+    # final check cannot show it within the bound (the bound itself is unchanged).
     direction = np.sign(sampler.closing_dofs)
     drivable = sampler.body_backoff_dofs.any(axis=1)
-    opened = np.zeros(dofs.shape, dtype=bool)  # DOFs a back-off opened, per grasp
-
-    def open_and_check(rows: np.ndarray, opening: np.ndarray) -> None:
-        dofs[rows] = np.clip(dofs[rows] - params.penetration_backoff_rad * direction * opening,
-                             sampler.dof_lower, sampler.dof_upper)
-        self_hit[rows], involved[rows], object_depth[rows] = sampler.hand_checks(
-            hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
-        xpos_r, xmat_r = sampler.kin.forward(palm_pos[rows], palm_mat[rows], hand.joints_from_dofs(dofs[rows]))
-        clearance[rows] = sampler.body_clearance(xpos_r, xmat_r, sampler.dense)
-
     for _ in range(params.penetration_backoffs):
-        deep = (clearance < -limit) | (object_depth > limit)  # (M, bodies)
         fixable = deep.any(axis=1) & ~(deep & ~drivable).any(axis=1) & ~self_hit
         rows = np.flatnonzero(fixable)
         if rows.size == 0:
             break
         opening = (deep[rows].astype(int) @ sampler.body_backoff_dofs) > 0  # (R, K)
-        opened[rows] |= opening
-        open_and_check(rows, opening)
-    # A back-off stops at the first state the sampled check passes, where the unsampled parts
-    # are likelier than elsewhere to be just over the bound: one more step opens those DOFs
-    # further (the full check runs again).
-    rows = np.flatnonzero(opened.any(axis=1) & ~self_hit)
-    if rows.size:
-        open_and_check(rows, opened[rows])
+        dofs[rows] = np.clip(dofs[rows] - params.penetration_backoff_rad * direction * opening,
+                             sampler.dof_lower, sampler.dof_upper)
+        self_hit[rows], involved[rows] = sampler.hand_checks(
+            hand.qpos(palm_pos[rows], palm_quat[rows], hand.joints_from_dofs(dofs[rows])))
+        xpos_r, xmat_r = sampler.kin.forward(palm_pos[rows], palm_mat[rows], hand.joints_from_dofs(dofs[rows]))
+        # Only the bodies that the opened DOFs move can change.
+        moved = (opening.astype(int) @ sampler.body_drives.T) > 0  # (R, nb)
+        new_clearance, new_deep, new_depth = sampler.penetration_check(xpos_r, xmat_r, moved)
+        clearance[rows] = np.where(moved, new_clearance, clearance[rows])
+        deep[rows] = np.where(moved, new_deep, deep[rows])
+        depth[rows] = np.where(moved, new_depth, depth[rows])
 
     joints = hand.joints_from_dofs(dofs)
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
-    hand_depth = np.maximum(0.0, -clearance.min(axis=1))
-    object_depth = object_depth.max(axis=1, initial=0.0)
     touching = np.sum(clearance <= params.contact_part_distance_m, axis=1) >= params.min_contact_parts
-    penetration = np.maximum(hand_depth, object_depth)
-
     lower, upper = np.asarray(hand.joint_lower), np.asarray(hand.joint_upper)
     within_limits = np.all((joints >= lower - 1e-9) & (joints <= upper + 1e-9), axis=1)
-    # The check samples the surfaces, so it can only underestimate the depth: keep a margin.
-    shallow = penetration <= limit
+    shallow = ~deep.any(axis=1)
     ok = within_limits & shallow & ~self_hit & touching
     return ok, {"palm_pos": palm_pos, "palm_quat": palm_quat, "joints": joints, "dofs": dofs,
-                "energy": sampler.contact_energy(xpos, xmat), "penetration": penetration,
+                "energy": sampler.contact_energy(xpos, xmat), "penetration": depth.max(axis=1, initial=0.0),
                 "rejected_penetration": ~shallow, "rejected_joint_limits": ~within_limits,
                 "rejected_self_collision": self_hit, "rejected_few_contacts": ~touching}
 

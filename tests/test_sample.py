@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.geometry import geom_signed_distance
+from pipeline.geometry import geom_signed_distance, pair_signed_distance
 from pipeline.grasps import GraspSet
 from pipeline.hands import bundled_hands, load_hand
 from pipeline.objects import PreparedObject, bundled_mesh, prepare_object
 from pipeline.params import PrepareParams, SampleParams
-from pipeline.sample import (GridQuery, GraspSampler, HandKinematics, HandPoints,
-                             coverage_fraction, palm_centres, primitive_surface_points,
-                             sample_grasps, sample_surface)
+from pipeline.sample import (GridQuery, GraspSampler, HandKinematics, HandPoints, SurfaceCharts,
+                             coverage_fraction, mesh_lattice_points, palm_centres,
+                             primitive_surface_points, sample_grasps, sample_surface)
 
 HANDS = sorted(bundled_hands())
 SUITE_OBJECT = "bottle"
@@ -239,7 +239,8 @@ def check_grasp_set(obj, hand, grasps: GraspSet, min_grasps: int, audit: int | N
     part_dist, object_depth = _part_distances(hand, sub, _object_samples(obj))
     hand_depth = _hand_point_depth(hand, sub, obj)
     penetration = np.maximum(object_depth, hand_depth)
-    assert penetration.max() <= PENETRATION_M + 1e-4, f"deepest penetration {penetration.max() * 1000:.2f} mm"
+    # The sampler proves the bound on the continuous surfaces, so no sampled audit may exceed it.
+    assert penetration.max() <= PENETRATION_M + 1e-6, f"deepest penetration {penetration.max() * 1000:.3f} mm"
     parts_in_contact = np.sum(part_dist <= CONTACT_M, axis=1)
     share = float(np.mean(parts_in_contact >= 3))
     assert share >= 0.9, f"only {share:.1%} of grasps have 3 hand parts within 5 mm"
@@ -360,14 +361,21 @@ def test_patched_points_give_the_same_clearance(prepared, hand_name):
     values = np.random.default_rng(4).uniform(sampler.var_lower, sampler.var_upper, (64, len(sampler.var_lower)))
     values[:, 0] = np.random.default_rng(5).uniform(-0.02, 0.04, 64)
     xpos, xmat = sampler.configure(points + 0.01 * normals, frame, values)
-    per_geom = HandPoints.from_geoms(hand.model, sampler.kin, np.asarray(hand.collision_geom_ids),
-                                     sampler.params.dense_point_spacing_m)
-    assert len(sampler.dense.local) > len(per_geom.local)  # the palm and long links are split
-    assert sampler.dense.count == per_geom.count
+    geom = sampler.charts.geom[sampler.hand_cells[0]]
+    groups = [np.flatnonzero(geom == g) for g in range(len(hand.collision_geom_ids))]
+    centres = np.array([sampler.hand_cell_points[i].mean(axis=0) for i in groups])
+    per_geom = HandPoints(sampler.geom_body, centres,
+                          np.array([np.linalg.norm(sampler.hand_cell_points[i] - c, axis=1).max()
+                                    for i, c in zip(groups, centres)]),
+                          tuple(sampler.hand_cell_points[i] for i in groups), tuple(groups))
+    assert len(sampler.dense.local) > len(per_geom.local) == len(hand.collision_geom_ids)  # palm, long links split
+    assert sampler.dense.count == per_geom.count == len(geom)
     patched = sampler.body_clearance(xpos, xmat, sampler.dense)
     whole = sampler.body_clearance(xpos, xmat, per_geom)
     assert np.any(whole < 0.005)  # some configurations touch or enter the object
     np.testing.assert_allclose(patched, whole, rtol=0, atol=1e-12)
+    # The final check measures the same dense points first (its clearance is this one).
+    np.testing.assert_allclose(sampler.penetration_check(xpos, xmat)[0], whole, rtol=0, atol=1e-12)
 
 
 def test_penetration_back_off_keeps_more_grasps_within_the_bound(prepared, tmp_path):
@@ -382,9 +390,10 @@ def test_penetration_back_off_keeps_more_grasps_within_the_bound(prepared, tmp_p
 
 
 @pytest.mark.parametrize("hand_name", HANDS)
-def test_palm_pre_check_agrees_with_the_final_check(prepared, hand_name):
-    """States rejected before auto-close (palm too deep) are exactly those the final check would
-    reject for their palm: same dense points, same object samples, MuJoCo's geom poses there."""
+def test_palm_pre_check_rejects_only_what_the_final_check_rejects(prepared, hand_name):
+    """States rejected before auto-close (palm sampled deeper than the bound) are rejected by the
+    final check too, and the palm's depth there really exceeds the bound (an independent dense
+    measure with MuJoCo's geom poses)."""
     hand = load_hand(hand_name)
     sampler = GraspSampler(prepared, hand, SampleParams())
     points, normals = sample_surface(prepared.mesh, 96, np.random.default_rng(6))
@@ -394,17 +403,121 @@ def test_palm_pre_check_agrees_with_the_final_check(prepared, hand_name):
     palm_pos, palm_mat = sampler.palm_pose(points + 0.02 * normals, frame, values)
     dofs = sampler.dofs_from_amplitudes(values[:, 3:])
     rejected = sampler.fixed_bodies_too_deep(palm_pos, palm_mat, dofs)
+    assert 5 <= rejected.sum() <= 91  # both outcomes occur
 
     fixed = ~sampler.body_drives.any(axis=1)
     joints = hand.joints_from_dofs(dofs)
-    quat = np.stack([_quat_of(m) for m in palm_mat])
-    _, _, object_depth = sampler.hand_checks(hand.qpos(palm_pos, quat, joints))
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
-    clearance = sampler.body_clearance(xpos, xmat, sampler.dense)
-    limit = sampler.params.max_penetration_m - sampler.params.check_margin_m
-    expected = ((clearance < -limit) | (object_depth > limit))[:, fixed].any(axis=1)
-    assert 5 <= expected.sum() <= 91  # both outcomes occur
-    np.testing.assert_array_equal(rejected, expected)
+    _, too_deep, _ = sampler.penetration_check(xpos, xmat)
+    assert np.all(too_deep[rejected][:, fixed].any(axis=1))
+    grasps = GraspSet(hand=hand.name, object=prepared.name, intent="", joint_names=list(hand.joint_names),
+                      dof_names=list(hand.dof_names), palm_pos=palm_pos[rejected],
+                      palm_quat=np.stack([_quat_of(m) for m in palm_mat[rejected]]), joints=joints[rejected],
+                      dofs=dofs[rejected], scores={}, extra={})
+    _, object_depth = _part_distances(hand, grasps, _object_samples(prepared, 20000))
+    depth = np.maximum(object_depth, _hand_point_depth(hand, grasps, prepared, spacing=0.002))
+    assert np.all(depth > PENETRATION_M - 1e-9)
+
+
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_hand_cells_cover_every_collision_geom(hand_name):
+    """Cell samples lie on their geom, every point of a cell is within the cell's radius of its
+    sample (also after splits), and the cells together cover each geom's whole surface."""
+    hand = load_hand(hand_name)
+    model, data = hand.model, mujoco.MjData(hand.model)
+    mujoco.mj_kinematics(model, data)
+    geoms = np.asarray(hand.collision_geom_ids)
+    charts = SurfaceCharts.from_geoms(model, geoms)
+    kin = HandKinematics(model, hand.palm_body_id, hand.joint_qpos_adr)
+    body_of = kin.body_ids[kin.body_index[model.geom_bodyid[geoms]]]
+
+    def on_geom(chart, points):  # body-frame points -> distance to their own geom (MuJoCo's poses)
+        body = body_of[charts.geom[chart]]
+        world = data.xpos[body] + np.einsum("pij,pj->pi", data.xmat[body].reshape(-1, 3, 3), points)
+        return pair_signed_distance(model, data, geoms[charts.geom[chart]], world)[0]
+
+    cells = charts.initial_cells(0.005)
+    for _ in range(3):  # and the cells' children, grandchildren
+        chart, u0, u1, v0, v1 = cells
+        rng = np.random.default_rng(len(chart))
+        u, v = rng.uniform(u0, u1), rng.uniform(v0, v1)
+        sample = charts.sample(chart, 0.5 * (u0 + u1), 0.5 * (v0 + v1))
+        inside = charts.sample(chart, u, v)
+        radius = charts.cell_radius(chart, u1 - u0, v1 - v0)
+        assert np.all(np.linalg.norm(inside - sample, axis=1) <= radius + 1e-12)
+        assert np.abs(on_geom(chart, sample)).max() < 1e-9 and np.abs(on_geom(chart, inside)).max() < 1e-9
+        cells = charts.split(*cells)
+    # Coverage: dense points of each geom's surface are within the largest radius of a sample.
+    chart, u0, u1, v0, v1 = charts.initial_cells(0.005)
+    sample = charts.sample(chart, 0.5 * (u0 + u1), 0.5 * (v0 + v1))
+    radius = charts.cell_radius(chart, u1 - u0, v1 - v0)
+    for column, g in enumerate(geoms):
+        mine = charts.geom[chart] == column
+        world = data.xpos[body_of[column]] + sample[mine] @ data.xmat[body_of[column]].reshape(3, 3).T
+        dense = primitive_surface_points(int(model.geom_type[g]), model.geom_size[g], 0.0007)
+        dense = data.geom_xpos[g] + dense @ data.geom_xmat[g].reshape(3, 3).T
+        gap = np.min(np.linalg.norm(dense[:, None] - world[None], axis=2), axis=1)
+        assert gap.max() <= radius[mine].max() + 1e-12, model.geom(g).name
+
+
+def test_mesh_lattice_covers_the_surface(prepared):
+    """Every surface point is within the returned radius of a lattice point, on a real mesh with
+    long thin triangles."""
+    from scipy.spatial import cKDTree
+
+    points, radius = mesh_lattice_points(prepared.mesh, 0.004)
+    assert radius <= 0.004 / np.sqrt(2) + 1e-12
+    _, gap, _ = prepared.mesh.nearest.on_surface(points[:: max(1, len(points) // 3000)])
+    assert gap.max() < 1e-9  # on the surface
+    probe, _ = sample_surface(prepared.mesh, 200_000, np.random.default_rng(8))
+    gap, _ = cKDTree(points).query(probe)
+    assert gap.max() <= radius + 1e-12
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_final_check_bounds_the_true_depth(prepared, hand_name):
+    """A grasp the final check passes is within the bound under a much denser independent
+    measure (hand points every 1 mm against ObjectSDF, 40k object samples against the exact geom
+    distances); a grasp measured deeper than the bound is never passed."""
+    hand = load_hand(hand_name)
+    sampler = GraspSampler(prepared, hand, SampleParams())
+    rng = np.random.default_rng(21)
+    count = 32
+    points, normals = sample_surface(prepared.mesh, count, rng)
+    frame = sampler.seed_frames(points, normals, rng.uniform(0, 2 * np.pi, count))
+    values = np.tile(np.concatenate([[0.0, 0.0, 0.0], sampler.amp_open]), (count, 1))
+    values[:, 0] = rng.uniform(-0.02, 0.01, count)
+    centre = points + 0.02 * normals
+    palm_pos, palm_mat = sampler.palm_pose(centre, frame, values)
+    dofs = sampler.auto_close(palm_pos, palm_mat, sampler.dofs_from_amplitudes(values[:, 3:]))
+    # Close a little further than auto-close: depths around the bound.
+    closing = np.sign(sampler.closing_dofs)
+    dofs = np.clip(dofs + closing * rng.uniform(0.0, 0.05, (count, 1)), sampler.dof_lower, sampler.dof_upper)
+    joints = hand.joints_from_dofs(dofs)
+    xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, joints)
+    _, too_deep, depth = sampler.penetration_check(xpos, xmat)
+    grasps = GraspSet(hand=hand.name, object=prepared.name, intent="", joint_names=list(hand.joint_names),
+                      dof_names=list(hand.dof_names), palm_pos=palm_pos,
+                      palm_quat=np.stack([_quat_of(m) for m in palm_mat]), joints=joints, dofs=dofs,
+                      scores={}, extra={})
+    _, object_depth = _part_distances(hand, grasps, _object_samples(prepared, 40_000))
+    dense = np.maximum(object_depth, _hand_point_depth(hand, grasps, prepared, spacing=0.001))
+    passed = ~too_deep.any(axis=1)
+    assert passed.sum() >= 3 and (~passed).sum() >= 3, passed.sum()  # both outcomes occur
+    assert np.all(dense[passed] <= PENETRATION_M + 1e-9), dense[passed].max()
+    assert not np.any(passed & (dense > PENETRATION_M))
+    # The reported depth is measured on surface points: the dense measure agrees to its spacing.
+    assert np.all(np.abs(depth.max(axis=1) - dense) <= 0.002)
+
+
+@pytest.mark.slow
+def test_whole_default_D_is_within_the_bound(prepared, tmp_path):
+    """The issue's audit on EVERY grasp of a default D (bottle x barrett), not a sample of it."""
+    hand = load_hand("barrett")
+    grasps = sample_grasps(prepared, hand, tmp_path, SampleParams(), seed=0)
+    numbers = check_grasp_set(prepared, hand, grasps, 2048, audit=None)
+    assert numbers["max_penetration_mm"] <= 1000 * PENETRATION_M
 
 
 def _quat_of(mat):

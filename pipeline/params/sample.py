@@ -51,9 +51,6 @@ class SampleParams:
     gives at most ``keep_per_seed`` grasps."""
     max_penetration_m: float = 0.002
     """Grasps whose hand penetrates the object deeper than this are rejected (issue: 2 mm)."""
-    check_margin_m: float = 0.0008
-    """Grasps are kept when the measured penetration is at most ``max_penetration_m`` minus
-    this: the final check samples both surfaces, so it can only underestimate the depth."""
     search_penetration_m: float = 0.0
     """Depth to which the sampled hand points may enter the object during annealing and
     auto-close (GraspIt!: colliding states are illegal). The slack up to ``max_penetration_m``
@@ -122,10 +119,10 @@ class SampleParams:
     final check measures hand points every ``dense_point_spacing_m``, which can only
     overestimate a link's distance."""
     penetration_backoffs: int = 8
-    """A grasp whose finger link ends deeper in the object than the final check allows opens
-    the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this many
-    times (auto-close measures coarser points than the final check), then once more (the first
-    passing state sits just inside the sampled bound); still too deep: rejected."""
+    """A grasp whose finger link the final check cannot show within ``max_penetration_m``
+    opens the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this
+    many times (auto-close measures coarser points than the final check); still too deep:
+    rejected."""
     penetration_backoff_rad: float = 0.03
     """Opening step of one penetration back-off, radians (metres for slides)."""
     self_collision_retries: int = 4
@@ -138,14 +135,27 @@ class SampleParams:
     close_point_spacing_m: float = 0.01
     """Spacing of the points on the closing links checked in every auto-close iteration."""
     dense_point_spacing_m: float = 0.005
-    """Spacing of the hand surface points of the final penetration check."""
+    """Side of the cells of the hand geoms' surfaces in the final penetration check, metres;
+    their samples are the dense hand points (which also measure which links touch)."""
     point_patch_m: float = 0.02
     """Side of the cubes that split the dense and closing points of each geom into patches with
     their own bounding spheres, so checks measure only the patches near the object (speed;
     the answers are the same)."""
     object_point_spacing_m: float = 0.004
-    """Spacing of the object surface samples checked against the hand geoms at the end (they
-    catch object edges and corners poking into a hand geom between its surface points)."""
+    """Spacing of the object surface points of the final penetration check (they catch object
+    edges and corners poking into a hand geom between the hand's own points): corners of
+    sub-triangles, or grids on skinny triangles, with a proven covering radius (at most
+    spacing / sqrt(2))."""
+    object_refine_spacings_m: tuple[float, ...] = (0.002, 0.0008)
+    """Finer object points, measured only around the points the cover before could not settle
+    (as the hand cells, with the hand geoms' exact signed distance); at the finest cover
+    (radius ~0.6-0.7 mm) an object point deeper than ~1.3 mm in a hand geom rejects the grasp."""
+    min_cell_radius_m: float = 0.00025
+    """The final check proves the depth bound, not only on samples. The signed distance is
+    1-Lipschitz, so a cell (of a hand geom's surface, or of the object's) whose points all lie
+    within r of its sample p is at most r - d(p) deep; a cell that this leaves possibly too
+    deep is split in two and measured again, down to cells of this radius: an unsettled
+    cell there (a sample deeper than 1.75 mm) rejects the grasp."""
     self_collision_depth_m: float = 0.001
     """Hand geoms of different links overlapping deeper than this are a self-collision."""
 
