@@ -191,6 +191,27 @@ def main() -> None:
                      float(np.median([r.l_grasp for r in warm_results])),
                      float(np.mean([r.l_grasp for r in warm_results])),
                      float(np.mean([r.iterations for r in warm_results])), "", ""])
+        # The same warm optimizer on the numpy code (numba kernels off): the kernels' share
+        # of the speed-up, in this run; its results differ from the compiled ones by rounding.
+        numpy_rate, numpy_gap = None, None
+        if kernels.AVAILABLE:
+            kernels.AVAILABLE = False
+            try:
+                reference = GraspOptimizer(geometry, contact, obj.sdf, params)
+                reference.optimize(all_qpos[0])
+                start_cpu = cpu_seconds()
+                reference_results = [reference.optimize(q) for q in all_qpos]
+                numpy_rate = len(all_qpos) / (cpu_seconds() - start_cpu)
+            finally:
+                kernels.AVAILABLE = True
+            numpy_gap = float(np.max(np.abs(np.array([r.residual for r in reference_results])
+                                            - np.array([r.residual for r in warm_results]))))
+            rows.append(["the same, numpy code (numba kernels off)", len(D), "", "", "", numpy_rate,
+                         float(np.median([r.residual for r in reference_results])),
+                         float(np.mean([r.residual for r in reference_results])),
+                         float(np.median([r.l_grasp for r in reference_results])),
+                         float(np.mean([r.l_grasp for r in reference_results])),
+                         float(np.mean([r.iterations for r in reference_results])), "", ""])
         # Fresh processes as the batch spawns them: numba kernels compiled (empty cache) or
         # loaded from the cache that the runs above filled.
         payload = tmp / "problem.pkl"
@@ -261,6 +282,7 @@ cores for Allegro.
                  "mean iterations (scipy: evaluations)", "L_grasp decreased", "max penetration mm"], rows)}
 
 - Compiled kernels (numba, `pipeline/kernels.py`): {"on" if kernels.AVAILABLE else "OFF (numba missing)"}.
+  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; final L differs by at most {numpy_gap:.1e} (rounding)."}
   A fresh process (imports and optimizer {cached[0]:.2f} s): first grasp {cold[1]:.2f} s with an
   empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
   with the cache filled; a second grasp {cached[2]:.3f} s.
