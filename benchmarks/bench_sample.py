@@ -154,7 +154,9 @@ def main() -> None:
             "`CPU s` is the process's CPU time (numpy may use both cores; other engineers' jobs "
             "inflate wall time more than CPU time). `candidates`: listed states that went through "
             "the checks (a palm found too deep before auto-close counts as a penetration "
-            "rejection).\n\n"
+            "rejection). `max penetration mm`: the deepest point the final check measured in D; "
+            "the check proves every grasp's true depth within 2 mm (tests/test_sample.py audits "
+            "a whole default D).\n\n"
             + markdown_table(["hand", "|D|", "wall s", "CPU s", "grasps/s", "evals/s", "seeds",
                               "candidates", "rounds",
                               "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
@@ -174,7 +176,9 @@ def main() -> None:
                     print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
                           flush=True)
             body = (load_line(start_load) + "Every bundled object x hand, default `SampleParams`, seed 0. The stage rejects "
-                    "grasps deeper than 2 mm (minus a 0.8 mm margin for the sampling error of the check), self-colliding, or touching "
+                    "grasps that may be deeper than 2 mm (the check proves the bound on the continuous surfaces: cells of "
+                    "the hand geoms and of the object whose samples leave room for a deeper point are split and measured "
+                    "again), self-colliding, or touching "
                     "the object (within 5 mm) with fewer than 3 links.\n\n"
                     + markdown_table(["object", "hand", "|D|", "wall s", "CPU s", "seeds", "rounds",
                                       "rej. penetration", "rej. < 3 contacts",

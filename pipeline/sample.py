@@ -8,9 +8,13 @@ angles, i.e. a cone around it). All chains advance together: one vectorized forw
 pass (:class:`HandKinematics`, checked against MuJoCo in the tests) and one signed-distance
 query per annealing step for the whole batch. The best ``keep_per_seed`` unique states of each
 chain are auto-closed (GraspIt!'s autoGrasp: every closing DOF moves until a link it drives
-touches the object) and checked: grasps that penetrate the object by more than
+touches the object) and checked: grasps that may penetrate the object by more than
 ``max_penetration_m``, collide with themselves, leave the joint limits or touch the object
-with fewer than ``min_contact_parts`` links are rejected. Each chain also lists
+with fewer than ``min_contact_parts`` links are rejected. The penetration check is a proof,
+not a sample: both surfaces are cut into cells of known radius, and a cell is passed only
+when the distance measured at its sample leaves no room, by the 1-Lipschitz signed
+distance, for any point of it deeper than the bound; the others are split and measured
+again (:meth:`GraspSampler.penetration_check`). Each chain also lists
 ``spare_per_seed`` next-best states: a state whose palm is already too deep is dropped before
 auto-close, and a chain that lost grasps to the checks tries its next states while the round
 is short, so fewer seeds reach the target; a chain still gives at most ``keep_per_seed``.
@@ -809,7 +813,7 @@ class GraspSampler:
         self.hand_cell_points = self.charts.sample(chart, 0.5 * (u0 + u1), 0.5 * (v0 + v1))
         self.hand_cell_radius = self.charts.cell_radius(chart, u1 - u0, v1 - v0)
         self.dense = HandPoints.from_samples(self.hand_cell_points, self.charts.geom[chart], self.geom_body,
-                                             params.point_patch_m)
+                                             params.dense_patch_m)
         self.object_covers = [PointCover.of_mesh(obj.mesh, s)
                               for s in (params.object_point_spacing_m, *params.object_refine_spacings_m)]
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)

@@ -174,10 +174,16 @@ def _object_samples(obj, count=5000):
 
 
 def _part_distances(hand, grasps, object_points):
-    """(M, bodies) distance from each hand body to the object samples; and (M,) deepest sample
-    inside any hand geom."""
+    """(M, bodies) distance from each hand body to the object samples (exact where within 5 mm,
+    else at least 5 mm); and (M,) deepest sample inside any hand geom."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.geometry import geom_bounding_radius
+
     model, data = hand.model, mujoco.MjData(hand.model)
     geoms = np.asarray(hand.collision_geom_ids)
+    reach = geom_bounding_radius(model, geoms) + CONTACT_M + 1e-6
+    tree = cKDTree(object_points)
     bodies = np.unique(model.geom_bodyid[geoms])
     column = {b: i for i, b in enumerate(bodies)}
     dist = np.full((len(grasps), len(bodies)), np.inf)
@@ -185,10 +191,14 @@ def _part_distances(hand, grasps, object_points):
     for i in range(len(grasps)):
         data.qpos[:] = hand.qpos(grasps.palm_pos[i], grasps.palm_quat[i], grasps.joints[i])
         mujoco.mj_kinematics(model, data)
-        d, _ = geom_signed_distance(model, data, geoms, object_points)
-        per_geom = d.min(axis=0)
-        depth[i] = max(0.0, -per_geom.min())
-        for g, value in zip(geoms, per_geom):
+        # Samples farther than a geom's bounding radius + 5 mm from its centre can neither be
+        # inside it nor within 5 mm of it: measured exactly are all the others.
+        for g, near in zip(geoms, tree.query_ball_point(data.geom_xpos[geoms], reach)):
+            if not near:
+                continue
+            d, _ = geom_signed_distance(model, data, np.array([g]), object_points[near])
+            value = float(d.min())
+            depth[i] = max(depth[i], -value)
             c = column[model.geom_bodyid[g]]
             dist[i, c] = min(dist[i, c], value)
     return dist, depth
@@ -423,6 +433,8 @@ def test_palm_pre_check_rejects_only_what_the_final_check_rejects(prepared, hand
 def test_hand_cells_cover_every_collision_geom(hand_name):
     """Cell samples lie on their geom, every point of a cell is within the cell's radius of its
     sample (also after splits), and the cells together cover each geom's whole surface."""
+    from scipy.spatial import cKDTree
+
     hand = load_hand(hand_name)
     model, data = hand.model, mujoco.MjData(hand.model)
     mujoco.mj_kinematics(model, data)
@@ -456,7 +468,7 @@ def test_hand_cells_cover_every_collision_geom(hand_name):
         world = data.xpos[body_of[column]] + sample[mine] @ data.xmat[body_of[column]].reshape(3, 3).T
         dense = primitive_surface_points(int(model.geom_type[g]), model.geom_size[g], 0.0007)
         dense = data.geom_xpos[g] + dense @ data.geom_xmat[g].reshape(3, 3).T
-        gap = np.min(np.linalg.norm(dense[:, None] - world[None], axis=2), axis=1)
+        gap, _ = cKDTree(world).query(dense)
         assert gap.max() <= radius[mine].max() + 1e-12, model.geom(g).name
 
 

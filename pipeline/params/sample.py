@@ -141,6 +141,9 @@ class SampleParams:
     """Side of the cubes that split the dense and closing points of each geom into patches with
     their own bounding spheres, so checks measure only the patches near the object (speed;
     the answers are the same)."""
+    dense_patch_m: float = 0.01
+    """Patch side of the final check's dense points: smaller than ``point_patch_m`` (that check
+    has no per-patch Python loop), so fewer points far from the object are measured (speed)."""
     object_point_spacing_m: float = 0.004
     """Spacing of the object surface points of the final penetration check (they catch object
     edges and corners poking into a hand geom between the hand's own points): corners of
