@@ -120,6 +120,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="optimize workers per item")
     parser.add_argument("--scaling-objects", nargs="+", default=["knife", "bottle"])
     parser.add_argument("--skip-end-to-end", action="store_true")
+    parser.add_argument("--skip-scaling", action="store_true")
     args = parser.parse_args()
 
     # Two reports, so that either part can be re-run alone (e.g. the scaling on a quiet machine).
@@ -129,6 +130,8 @@ def main() -> None:
             f"optimize with {args.workers} worker processes; stage times from the manifests.\n\n"
             + end_to_end(args.objects, args.hands, args.intents, args.workers)))
         print(path.read_text())
+    if args.skip_scaling:
+        return
     load_before = os.getloadavg()
     table = scaling(args.scaling_objects, ["barrett", "allegro"], ["use"])
     path = write_report("batch_scaling", "Batch: scaling over executors", (
