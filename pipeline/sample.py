@@ -814,6 +814,7 @@ class GraspSampler:
         self.hand_cell_radius = self.charts.cell_radius(chart, u1 - u0, v1 - v0)
         self.dense = HandPoints.from_samples(self.hand_cell_points, self.charts.geom[chart], self.geom_body,
                                              params.dense_patch_m)
+        self._group_layouts: dict[int, tuple] = {}  # see _group_layout
         self.object_covers = [PointCover.of_mesh(obj.mesh, s)
                               for s in (params.object_point_spacing_m, *params.object_refine_spacings_m)]
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
@@ -1240,17 +1241,36 @@ class GraspSampler:
         in patches near the object: a patch whose bounding sphere is farther than
         ``clearance_cap`` (far beyond any covering radius) holds no point that needs measuring."""
         batch = len(xpos)
-        centres = xpos[:, points.body_index] + np.einsum("bgij,gj->bgi", xmat[:, points.body_index], points.centre)
-        centre_dist = self._distance_lower_bound(centres.reshape(-1, 3), exact_band=False).reshape(batch, -1)
-        close = centre_dist < points.radius + self.clearance_cap  # (B, G)
-        if bodies is not None:
-            close &= bodies[:, points.body_index]
-        rows, group = np.nonzero(close)
-        sizes = np.array([len(i) for i in points.index])[group]
-        flat = np.concatenate(points.index)
-        starts = (np.cumsum([len(i) for i in points.index]) - [len(i) for i in points.index])[group]
+        # Patch centres body by body: gathering a (B, G, 3, 3) copy of the body rotations for
+        # thousands of patches cost more than the distances themselves. (A centre that differs
+        # in its last bit can only move a patch whose points all lie beyond the clearance cap
+        # in or out, and such points change no clearance, depth or verdict.)
+        centres = np.empty((batch, len(points.body_index), 3))
+        for b in np.unique(points.body_index):
+            of_body = np.flatnonzero(points.body_index == b)
+            centres[:, of_body] = xpos[:, b, None, :] + points.centre[of_body] @ np.swapaxes(xmat[:, b], 1, 2)
+        # Only the (grasp, patch) pairs of the bodies asked for are measured (a back-off
+        # re-measures the links it moved, not the whole hand); the grid distance is pointwise,
+        # so the measured pairs get the same values as in a full call.
+        asked = (np.ones((batch, len(points.body_index)), dtype=bool) if bodies is None
+                 else bodies[:, points.body_index])
+        candidates = np.flatnonzero(asked)
+        centre_dist = self._distance_lower_bound(centres.reshape(-1, 3)[candidates], exact_band=False)
+        pair = candidates[centre_dist < np.tile(points.radius, batch)[candidates] + self.clearance_cap]
+        rows, group = np.divmod(pair, len(points.body_index))
+        all_sizes, all_starts, flat = self._group_layout(points)
+        sizes, starts = all_sizes[group], all_starts[group]
         offset = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
         return np.repeat(rows, sizes), flat[np.repeat(starts, sizes) + offset]
+
+    def _group_layout(self, points: HandPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(G,) sizes and start offsets of ``points``' groups in the (P,) concatenation of their
+        indices, and that concatenation; built once per point set (every check reads them)."""
+        layouts = self._group_layouts
+        if id(points) not in layouts:  # the point set is kept too, so that its id stays its own
+            sizes = np.fromiter((len(i) for i in points.index), dtype=int, count=len(points.index))
+            layouts[id(points)] = (points, sizes, np.cumsum(sizes) - sizes, np.concatenate(points.index))
+        return layouts[id(points)][1:]
 
     def object_certificate(self, xpos: np.ndarray, xmat: np.ndarray, columns: np.ndarray | None = None,
                            certify: bool = True, bodies: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -1293,11 +1313,15 @@ class GraspSampler:
         ball_geom = position_of[self.ball_column[balls]]  # (S,) index into columns
         centres = geom_pos[:, ball_geom] + np.einsum("msij,sj->msi", geom_mat[:, ball_geom], self.ball_centre[balls])
         reach = np.broadcast_to(self.ball_radius[balls] + margin + 1e-6, (grasps, len(balls))).reshape(-1)
-        # Balls far from the object (by the grid, whose error is far below the clearance cap)
-        # hold no object point: not queried.
-        queried = np.flatnonzero(self._distance_lower_bound(centres.reshape(-1, 3), exact_band=False)
-                                 < reach + self.clearance_cap)
-        hits = cover.tree.query_ball_point(centres.reshape(-1, 3)[queried], reach[queried])
+        # Balls of (grasp, body) pairs not asked for hold no point that is measured, and balls
+        # far from the object (by the grid, whose error is far below the clearance cap) hold no
+        # object point: neither is queried.
+        candidates = (np.arange(grasps * len(balls)) if bodies is None
+                      else np.flatnonzero(bodies[:, body[ball_geom]]))
+        queried = candidates[self._distance_lower_bound(centres.reshape(-1, 3)[candidates], exact_band=False)
+                             < reach[candidates] + self.clearance_cap]
+        # Unsorted hits: the (row, point) pairs are sorted and made unique below anyway.
+        hits = cover.tree.query_ball_point(centres.reshape(-1, 3)[queried], reach[queried], return_sorted=False)
         sizes = np.fromiter((len(h) for h in hits), dtype=int, count=len(hits))
         ball_rows = np.repeat(queried, sizes)  # grasp * S + ball
         rows = (ball_rows // len(balls)) * count + ball_geom[ball_rows % len(balls)]
