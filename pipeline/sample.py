@@ -1323,15 +1323,16 @@ class GraspSampler:
         # Unsorted hits: the (row, point) pairs are sorted and made unique below anyway.
         hits = cover.tree.query_ball_point(centres.reshape(-1, 3)[queried], reach[queried], return_sorted=False)
         sizes = np.fromiter((len(h) for h in hits), dtype=int, count=len(hits))
-        ball_rows = np.repeat(queried, sizes)  # grasp * S + ball
-        rows = (ball_rows // len(balls)) * count + ball_geom[ball_rows % len(balls)]
+        ball_row = (queried // len(balls)) * count + ball_geom[queried % len(balls)]  # grasp * G + geom
+        rows = np.repeat(ball_row, sizes)
         index = np.fromiter(itertools.chain.from_iterable(hits), dtype=int, count=int(sizes.sum()))
         flat_pos, flat_mat = geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 3, 3)
         # Outside a geom's local bounding box grown by the margin: farther than the margin.
-        local = np.einsum("pji,pj->pi", flat_mat[rows], cover.points[index] - flat_pos[rows])
-        near = np.all(np.abs(local) <= self.geom_half_extent[columns][rows % count] + margin, axis=1)
-        if bodies is not None:
-            near &= bodies[rows // count, body[rows % count]]
+        # Each ball's hits share its geom's pose: repeated per ball, cheaper than gathered per hit.
+        local = np.einsum("pji,pj->pi", np.repeat(flat_mat[ball_row], sizes, axis=0),
+                          cover.points[index] - np.repeat(flat_pos[ball_row], sizes, axis=0))
+        half = np.repeat(self.geom_half_extent[columns][ball_geom[queried % len(balls)]] + margin, sizes, axis=0)
+        near = np.all(np.abs(local) <= half, axis=1)
         rows, index = rows[near], index[near]
         if rows.size:  # overlapping balls find some points twice
             key = _unique_integers(rows.astype(np.int64) * len(cover.points) + index)
