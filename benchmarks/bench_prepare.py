@@ -23,7 +23,7 @@ import trimesh
 from benchmarks.common import markdown_table, write_report
 from pipeline.objects import PreparedObject, bundled_mesh, bundled_objects, prepare_object
 from pipeline.params import PrepareParams
-from pipeline.sdf import MeshDistance, ObjectSDF
+from pipeline.sdf import MeshDistance
 
 SDF_OBJECTS = ["mug", "knife", "wine_glass"]
 N_UNIFORM, N_NEAR, N_TRIMESH = 100_000, 100_000, 1_000

@@ -223,7 +223,7 @@ class Run:
 
     def __call__(self) -> None:
         from pipeline.make import run_graph, run_stage
-        from pipeline.stages import item_stages, load_hand_cached, report_stage
+        from pipeline.stages import item_stages, report_stage
 
         ctx = self.common.context()
         _report(*run_graph(item_stages(ctx, self.object, self.hand, self.intent), force=self.common.force))

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 
 from pipeline.errors import MeshError, InputError, StageError, UnknownNameError
-from pipeline.io import load_npz, save_npz, write_json, write_text
+from pipeline.io import write_json, write_text
 from pipeline.params.prepare import PrepareParams
 from pipeline.progress import progress_bar
 from pipeline.sdf import ObjectSDF

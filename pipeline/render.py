@@ -36,7 +36,6 @@ from pipeline.io import write_json  # noqa: E402
 from pipeline.png import write_png  # noqa: E402
 
 if TYPE_CHECKING:
-    from pipeline.contact import ContactMap
     from pipeline.hands import Hand
     from pipeline.objects import PreparedObject
 

@@ -805,8 +805,6 @@ class GraspSampler:
         # The final check's cells: the hand geoms' surfaces (their samples are the dense points)
         # and the object's surface (object features poking into a hand geom between the hand's
         # own points: a cube edge into a palm face).
-        from scipy.spatial import cKDTree
-
         self.charts = SurfaceCharts.from_geoms(model, self.geom_ids)
         self.hand_cells = self.charts.initial_cells(params.dense_point_spacing_m)
         chart, u0, u1, v0, v1 = self.hand_cells
