@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -12,8 +11,9 @@ from pipeline import export
 from pipeline.errors import InputError
 from pipeline.grasps import GraspSet, read_grasp_json
 from pipeline.params import PrepareParams
+from shared_data import CONTACTDB_MESHES
 
-MESH = Path("/work/shared/data/contactdb_meshes/torus_medium.stl")
+MESH = CONTACTDB_MESHES / "torus_medium.stl"
 
 
 @pytest.fixture(scope="module")

@@ -20,8 +20,9 @@ from pipeline.geometry import (
     segment_distances,
     update_kinematics,
 )
+from shared_data import MENAGERIE_ALLEGRO_XML
 
-ALLEGRO = "/work/shared/data/menagerie_wonik_allegro/right_hand.xml"
+ALLEGRO = str(MENAGERIE_ALLEGRO_XML)
 
 # One body per primitive, rotated off-axis so that the world->local transform is exercised,
 # plus a tiny probe sphere on a mocap body for MuJoCo's own distance query.
@@ -145,6 +146,7 @@ def test_nearest_part_picks_smallest_distance(shapes):
     assert np.allclose(np.linalg.norm(closest - points, axis=1), np.abs(dist))
 
 
+@pytest.mark.skipif(not MENAGERIE_ALLEGRO_XML.is_file(), reason="Menagerie Allegro not present")
 def test_distance_jacobian_matches_finite_differences_on_allegro():
     """d SDF(p)/dq at fixed world points on a free-floating Allegro: analytic vs central
     differences (h = 1e-6 in qvel, integrated through mj_integratePos), tolerance 1e-5 m."""

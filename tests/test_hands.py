@@ -15,9 +15,10 @@ import pytest
 
 from pipeline.errors import HandCardError, UnknownNameError
 from pipeline.hands import BUNDLED_DIR, FREE_JOINT, Hand, bundled_hands, list_hands, load_hand, read_card
+from shared_data import MENAGERIE_ALLEGRO_XML
 
 FIXTURE_CARD = Path(__file__).parent / "fixtures" / "menagerie_allegro" / "card.toml"
-MENAGERIE_XML = Path("/work/shared/data/menagerie_wonik_allegro/right_hand.xml")
+MENAGERIE_XML = MENAGERIE_ALLEGRO_XML
 has_menagerie = pytest.mark.skipif(not MENAGERIE_XML.is_file(), reason="Menagerie Allegro not present")
 
 # The paper's table (ContactGrasp, IROS 2019, Table I): independent articulation DOFs K,

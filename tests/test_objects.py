@@ -17,8 +17,9 @@ from pipeline.objects import (
     BUNDLED_DIR, PreparedObject, bundled_mesh, bundled_objects, bundled_spec, check_name, fill_holes,
     prepare_object)
 from pipeline.params import PrepareParams
+from shared_data import CONTACTDB_MESHES
 
-CONTACTDB = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "contactdb_meshes"
+CONTACTDB = CONTACTDB_MESHES
 SHOWCASE = ["mug", "wine_glass", "flashlight", "knife", "cell_phone", "computer_mouse", "hammer", "bottle"]
 FAST = PrepareParams(coacd_max_parts=4, sdf_resolution=32, sdf_max_spacing_m=0.01)
 

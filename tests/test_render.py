@@ -20,11 +20,10 @@ from pipeline.errors import InputError, UnknownNameError
 from pipeline.params import PrepareParams, ReportParams
 from pipeline.png import decode_png, encode_png
 from pipeline.report import render_in_child
+from shared_data import CONTACTDB_MESHES
 
 REPO = Path(__file__).resolve().parent.parent
-MESH = Path("/work/shared/data/contactdb_meshes/cylinder_medium.stl")
-if not MESH.exists():
-    MESH = REPO.parent / "shared" / "data" / "contactdb_meshes" / "cylinder_medium.stl"
+MESH = CONTACTDB_MESHES / "cylinder_medium.stl"
 SIZE = ReportParams(image_width=240, image_height=180)
 
 

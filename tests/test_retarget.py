@@ -11,8 +11,10 @@ from pipeline.errors import InputError
 from pipeline.grasps import GraspSet
 from pipeline.hands import load_hand
 from pipeline.retarget import finger_chain, finger_roles, resample_polyline, retarget_grasp, rigid_fit
+from shared_data import MENAGERIE_ALLEGRO_XML, SHARED_DATA
 
 MENAGERIE_CARD = Path(__file__).parent / "fixtures" / "menagerie_allegro" / "card.toml"
+has_menagerie = pytest.mark.skipif(not MENAGERIE_ALLEGRO_XML.is_file(), reason="Menagerie Allegro not present")
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +72,7 @@ def test_retargeting_a_hand_onto_itself_recovers_the_grasp(allegro):
     np.testing.assert_allclose(mapped.grasp.joints, grasp.joints, atol=0.01)
 
 
+@has_menagerie
 def test_retargeting_onto_another_model_of_the_same_kinematics_matches_the_chains(allegro):
     """Our Allegro MJCF onto Menagerie's (other bodies, other tip sites, same kinematics)."""
     menagerie = load_hand(MENAGERIE_CARD)
@@ -82,12 +85,13 @@ def test_retargeting_onto_another_model_of_the_same_kinematics_matches_the_chain
     assert np.all(mapped.grasp.joints <= menagerie.joint_upper + 1e-9)
 
 
+@has_menagerie
 def test_hands_without_shared_finger_roles_are_refused(allegro, tmp_path):
     card = MENAGERIE_CARD.read_text()
     for old, new in (("ff =", "f1 ="), ("mf =", "f2 ="), ("rf =", "f3 ="), ("th =", "f4 =")):
         card = card.replace(old, new)
     renamed = tmp_path / "card.toml"
-    renamed.write_text(card.replace("../../../../shared", str(Path("/work/shared"))))
+    renamed.write_text(card.replace("../../../../shared", str(SHARED_DATA.parent)))
     other = load_hand(renamed)
     with pytest.raises(InputError, match=r"shared role.*f1, f2, f3, f4"):
         retarget_grasp(allegro, _grasp(allegro, np.random.default_rng(0)), 0, other)

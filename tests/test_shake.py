@@ -22,8 +22,9 @@ from pipeline.grasps import GraspSet
 from pipeline.hands import load_hand
 from pipeline.objects import PreparedObject, bundled_mesh, bundled_objects, prepare_object
 from pipeline.params import PrepareParams, ShakeParams
+from shared_data import CONTACTDB_MESHES
 
-SHARED_BOTTLE = Path("/work/shared/data/contactdb_meshes/water_bottle.stl")
+SHARED_BOTTLE = CONTACTDB_MESHES / "water_bottle.stl"
 # The hand: HumanHand 20 DOF with its card's gains (kp 40 N m/rad, at most 4 N m).
 HAND = "human20"
 
