@@ -1,13 +1,14 @@
 # make demo: set up everything, run the pipeline on the bundled objects, write reports/index.html
 # make test: set up everything, run the test suite
-# make bench: set up everything, run the benchmarks into reports/benchmarks/
+# make bench: set up everything, run the benchmarks into reports/benchmarks/ (with the sweeps over
+#   every bundled object, ~50 min); make bench-quick: the same without the sweeps (~10 min)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup system-deps demo test test-fast bench clean
+.PHONY: setup system-deps demo test test-fast bench bench-quick clean
 
 setup: $(VENV)/.installed system-deps
 
@@ -31,6 +32,9 @@ test-fast: setup
 
 bench: setup
 	$(PY) -m benchmarks.run_all
+
+bench-quick: setup
+	$(PY) -m benchmarks.run_all --quick
 
 clean:
 	rm -rf runs reports/*/ reports/index.html

@@ -7,8 +7,14 @@
    executor at 1 and 2 jobs and with Ray at 2, as speedup ratios against 1 local job measured in
    this same run; peak resident memory per worker.
 
+``--sweep`` times every bundled object x hand x intent end to end instead of the bottle alone
+and writes ``batch_sweep.md``. Within one object x hand the intents share D (the sample stage
+is contact-agnostic and runs once), so each row also gives the item on its own: its measured
+wall plus the sample stage's wall where it was reused.
+
 Usage: python -m benchmarks.bench_batch [--objects bottle] [--hands human20 allegro barrett]
-       [--intents use] [--scaling-objects knife mug] [--skip-end-to-end]
+       [--intents use] [--sweep] [--scaling-objects knife mug] [--skip-end-to-end]
+       [--skip-scaling]
 """
 
 from __future__ import annotations
@@ -46,7 +52,10 @@ def stage_walls(runs: Path, obj: str, hand: str, intent: str) -> dict[str, float
     return walls
 
 
-def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers: int) -> str:
+def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers: int) -> tuple[str, list]:
+    """Times every item; returns the markdown table and the rows (last column: the goal)."""
+    from pipeline.grasps import GraspSet
+
     runs = Path(tempfile.mkdtemp(prefix="bench_e2e_"))
     ctx = RunContext(runs_dir=runs, params=Params(), seed=0, workers=workers)
     # CoACD cached: prepare first, outside the timed items.
@@ -54,27 +63,40 @@ def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers
     rows = []
     for obj in objects:
         for hand in hands:
-            for intent in intents:
+            for position, intent in enumerate(intents):
                 start = time.perf_counter()
                 results = run_waves(plan([obj], [hand], [intent], report=False), ctx, runs / "reports",
                                     False)
                 wall = time.perf_counter() - start
                 failed = [r for r in results if r.status == "failed"]
                 walls = stage_walls(runs, obj, hand, intent)
-                from pipeline.grasps import GraspSet
-
+                # The first intent of an object x hand ran the sample stage; later ones reused D.
+                alone = wall + (walls["sample"] if position > 0 else 0.0)
                 try:
                     size = len(GraspSet.load(runs / obj / hand / "sample" / "grasps.npz"))
                 except Exception:  # noqa: BLE001 - a failed item still gets its row
                     size = 0
-                rows.append([obj, hand, intent, size, wall,
+                rows.append([obj, hand, intent, size, wall, alone,
                              *[walls[s] for s in STAGES[1:]],
-                             "goal met" if wall < 60 and not failed else
+                             "goal met" if alone < 60 and not failed else
                              ("FAILED: " + failed[0].error[:60] if failed else "over 60 s")])
     shutil.rmtree(runs, ignore_errors=True)
-    header = ["object", "hand", "intent", "|D|", "item wall s (CoACD cached)", *[f"{s} s" for s in STAGES[1:]],
-              "goal < 60 s"]
-    return markdown_table(header, rows)
+    header = ["object", "hand", "intent", "|D|", "item wall s (CoACD cached)",
+              "item alone s (with sample)", *[f"{s} s" for s in STAGES[1:]], "goal < 60 s"]
+    return markdown_table(header, rows), rows
+
+
+def sweep_summary(rows: list) -> str:
+    """Per hand: items meeting the goal, and the spread of the item-alone wall."""
+    import numpy as np
+
+    lines = ["| hand | items | goal met | item alone s: min | median | max |", "|---|---|---|---|---|---|"]
+    for hand in dict.fromkeys(r[1] for r in rows):
+        alone = np.array([r[5] for r in rows if r[1] == hand])
+        met = sum(r[-1] == "goal met" for r in rows if r[1] == hand)
+        lines.append(f"| {hand} | {len(alone)} | {met} | {alone.min():.1f} | {np.median(alone):.1f} | "
+                     f"{alone.max():.1f} |")
+    return "\n".join(lines)
 
 
 def scaling(objects: list[str], hands: list[str], intents: list[str]) -> str:
@@ -121,14 +143,32 @@ def main() -> None:
     parser.add_argument("--scaling-objects", nargs="+", default=["knife", "bottle"])
     parser.add_argument("--skip-end-to-end", action="store_true")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument("--sweep", action="store_true",
+                        help="every bundled object x hand x intent (batch_sweep.md), no scaling")
     args = parser.parse_args()
 
-    # Two reports, so that either part can be re-run alone (e.g. the scaling on a quiet machine).
+    # Separate reports, so that each part can be re-run alone (e.g. the scaling on a quiet machine).
+    if args.sweep:
+        objects = sorted(p.parent.name for p in (ROOT / "objects").glob("*/mesh.obj"))
+        intents = sorted(p.stem for p in (ROOT / "objects" / objects[0]).glob("*.json"))
+        load_before = os.getloadavg()
+        table, rows = end_to_end(objects, args.hands, intents, args.workers)
+        path = write_report("batch_sweep", "Batch: end to end, every bundled object x hand x intent", (
+            "## Every item, full default sizes\n\n"
+            f"optimize with {args.workers} worker processes; stage times from the manifests; CoACD "
+            "cached (prepare ran first, untimed). Items run one after the other in this order; an "
+            "object x hand's second intent reuses its D, so *item alone* adds the sample stage's "
+            "wall to it: that is the item as a batch of its own would take, and the goal applies "
+            f"to it. Load average (1 min) before: {load_before[0]:.1f}, at the end: "
+            f"{os.getloadavg()[0]:.1f} (2 cores).\n\n"
+            + sweep_summary(rows) + "\n\n" + table))
+        print(path.read_text())
+        return
     if not args.skip_end_to_end:
         path = write_report("batch", "Batch: end to end per item", (
             "## End to end per item, full default sizes\n\n"
             f"optimize with {args.workers} worker processes; stage times from the manifests.\n\n"
-            + end_to_end(args.objects, args.hands, args.intents, args.workers)))
+            + end_to_end(args.objects, args.hands, args.intents, args.workers)[0]))
         print(path.read_text())
     if args.skip_scaling:
         return
