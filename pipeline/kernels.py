@@ -571,3 +571,75 @@ def self_collision_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, bound_rad
                 column_out[count] = b
                 count += 1
     return sample_out[:count].copy(), column_out[:count].copy(), values[:count].copy()
+
+
+@_compile
+def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sample_start, sample_count,
+                        sample_local, thumb, table, shape, origin, spacing, band):
+    """The grid part of ``tasks.PenetrationTask.object_queries`` in one pass.
+
+    Geom centres inside the grid get the grid distance; a geom whose centre is farther
+    than its bounding radius + ``reach`` keeps no sample. The samples of the other geoms
+    (stored geom by geom: ``sample_start[g] + range(sample_count[g])``) that lie inside
+    the grid, then the thumb point if inside, are looked up with :func:`grid_query`.
+
+    Returns:
+        exact_centres: True if a centre inside the grid lies within ``band`` of the
+            surface (its distance needs the exact mesh): the caller then takes the
+            general path and the other outputs are empty.
+        samples_idx (S,), samples (S, 3): kept sample indices and world positions;
+        thumb_near: the thumb point is inside the grid;
+        values (S [+1], 4), flags (S [+1],): :func:`grid_query`'s answer for the samples
+            (and the thumb point last).
+    """
+    g = len(geom_ids)
+    centres = np.empty((g, 3))
+    for j in range(g):
+        for k in range(3):
+            centres[j, k] = geom_xpos[geom_ids[j], k]
+    inside = in_grid(shape, origin, spacing, centres)
+    centre_values = trilinear(table, shape, origin, spacing, centres)
+    close = np.zeros(g, dtype=np.bool_)
+    total = 0
+    for j in range(g):
+        if not inside[j]:
+            continue
+        if abs(centre_values[j, 0]) < band:
+            return True, np.empty(0, dtype=np.int64), np.empty((0, 3)), False, np.empty((0, 4)), \
+                np.empty(0, dtype=np.uint8)
+        if centre_values[j, 0] < bound_radius[j] + reach:
+            close[j] = True
+            total += sample_count[j]
+    points = np.empty((total + 1, 3))
+    index = np.empty(total, dtype=np.int64)
+    count = 0
+    for j in range(g):
+        if not close[j]:
+            continue
+        geom = geom_ids[j]
+        m = geom_xmat[geom]
+        for s in range(sample_start[j], sample_start[j] + sample_count[j]):
+            lx, ly, lz = sample_local[s, 0], sample_local[s, 1], sample_local[s, 2]
+            # The same products and sums, in the same order, as HandGeometry.sample_world.
+            points[count, 0] = geom_xpos[geom, 0] + (m[0] * lx + m[1] * ly + m[2] * lz)
+            points[count, 1] = geom_xpos[geom, 1] + (m[3] * lx + m[4] * ly + m[5] * lz)
+            points[count, 2] = geom_xpos[geom, 2] + (m[6] * lx + m[7] * ly + m[8] * lz)
+            keep = True
+            for k in range(3):
+                u = (points[count, k] - origin[k]) / spacing
+                if not (u >= 0 and u <= shape[k] - 1):
+                    keep = False
+            if keep:
+                index[count] = s
+                count += 1
+    thumb_near = True
+    for k in range(3):
+        u = (thumb[k] - origin[k]) / spacing
+        if not (u >= 0 and u <= shape[k] - 1):
+            thumb_near = False
+    if thumb_near:
+        for k in range(3):
+            points[count, k] = thumb[k]
+    used = count + 1 if thumb_near else count
+    values, flags = grid_query(table, shape, origin, spacing, points[:used], band)
+    return False, index[:count].copy(), points[:count].copy(), thumb_near, values, flags

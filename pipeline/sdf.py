@@ -134,6 +134,9 @@ class MeshDistance:
         The direction is (point - closest) / distance away from the surface and the feature's
         pseudo-normal on it; both point outward.
         """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(points) <= chunk:  # the optimizer's few dozen points: no chunk buffers
+            return self._query_chunk(points, None)[:3]
         return self.query_with_faces(points, chunk)[:3]
 
     def query_with_faces(self, points: np.ndarray, chunk: int = 16384, candidate_faces: np.ndarray | None = None):
@@ -249,6 +252,7 @@ class ObjectSDF:
     glass), and contacts need sub-millimetre distances. 0 turns it off (grid only)."""
     _exact: MeshDistance | None = field(default=None, repr=False)
     _table: np.ndarray | None = field(default=None, repr=False)
+    _grid: tuple | None = field(default=None, repr=False)
 
     @classmethod
     def build(cls, mesh: trimesh.Trimesh, resolution: int = 64, padding_m: float = 0.05,
@@ -382,12 +386,27 @@ class ObjectSDF:
             grad[ask] = direction
         return dist, grad
 
+    def grid_arrays(self, exact_band: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        """What :func:`pipeline.kernels.grid_query` takes: (node table (n, 4), shape (3,),
+        origin (3,), spacing m, exact band m (-1: none)); cached but for the band."""
+        cached = self._grid
+        if cached is None:
+            cached = (self._interp_table(), np.array(self.values.shape, dtype=np.int64),
+                      np.ascontiguousarray(self.origin, dtype=np.float64), float(self.spacing))
+            self._grid = cached
+        band = self.exact_band_cells * self.spacing if exact_band and self.exact_band_cells > 0 else -1.0
+        return (*cached, float(band))
+
     def _query_compiled(self, points: np.ndarray, exact_band: bool) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`query` with the grid part in one compiled pass (same answers)."""
-        band = self.exact_band_cells * self.spacing if exact_band and self.exact_band_cells > 0 else -1.0
-        values, flags = kernels.grid_query(self._interp_table(), np.array(self.values.shape),
-                                           np.asarray(self.origin, dtype=np.float64), float(self.spacing),
-                                           points, band)
+        table, shape, origin, spacing, band = self.grid_arrays(exact_band)
+        values, flags = kernels.grid_query(table, shape, origin, spacing, points, band)
+        return self.finish_grid_query(points, values, flags)
+
+    def finish_grid_query(self, points: np.ndarray, values: np.ndarray,
+                          flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dist (N,), grad (N, 3)) from :func:`pipeline.kernels.grid_query`'s answer
+        (values (N, 4), flags (N,)) for points (N, 3): flagged points asked exactly."""
         dist, grad = values[:, 0], values[:, 1:]
         if not flags.any():
             return dist, grad

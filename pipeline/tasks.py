@@ -934,6 +934,10 @@ class PenetrationTask(_ResidualTask):
         data = configuration.data
         hand = self.hand
         sdf = self.object_sdf
+        self._queries = self._compiled_queries(data) if kernels.AVAILABLE else None
+        if self._queries is not None:
+            self._queries_key = key
+            return self._queries
         # A geom whose bounding sphere is clear of the object (centre SDF > radius + margin)
         # has no sample within the margin: skip its samples (the SDF is 1-Lipschitz).
         centres = data.geom_xpos[hand.geom_ids]
@@ -956,6 +960,28 @@ class PenetrationTask(_ResidualTask):
                          "thumb": (dist[count:], grad[count:]) if thumb_near else None}
         self._queries_key = key
         return self._queries
+
+    def _compiled_queries(self, data: mujoco.MjData) -> dict[str, Any] | None:
+        """:meth:`object_queries` with its grid part in one compiled pass
+        (:func:`pipeline.kernels.hand_object_queries`), for an ``ObjectSDF``; None where
+        the general path must answer (another SDF, a geom centre within the exact band)."""
+        sdf = self.object_sdf
+        grid_arrays = getattr(sdf, "grid_arrays", None)
+        if grid_arrays is None:
+            return None
+        hand = self.hand
+        table, shape, origin, spacing, band = grid_arrays(self.exact_sdf)
+        view = hand.compiled_view()  # starts, counts and local samples in geom order
+        exact_centres, samples_idx, samples, thumb_near, values, flags = kernels.hand_object_queries(
+            data.geom_xpos, data.geom_xmat, view[0], view[3], self.margin + 0.002, view[6], view[7], view[8],
+            data.site_xpos[hand.thumb_site_id], table, shape, origin, spacing, band)
+        if exact_centres:
+            return None
+        points = np.concatenate([samples, data.site_xpos[hand.thumb_site_id][None]]) if thumb_near else samples
+        dist, grad = sdf.finish_grid_query(points, values, flags)
+        count = len(samples)
+        return {"samples_idx": samples_idx, "samples": samples, "dist": dist[:count], "grad": grad[:count],
+                "thumb": (dist[count:], grad[count:]) if thumb_near else None}
 
     def _evaluate(self, configuration):
         hand = self.hand

@@ -410,3 +410,31 @@ def test_compiled_self_collision_pairs_equal_the_numpy_ones(hand_name, monkeypat
         np.testing.assert_allclose(compiled[2], reference[2], rtol=0, atol=1e-12)
         np.testing.assert_allclose(compiled[3], reference[3], rtol=0, atol=1e-12)
     assert found > 0
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("gap", [-0.002, 0.004, 0.02])
+def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypatch):
+    """The penetration task's object query in one compiled pass keeps the same samples,
+    in the same order, with the numpy path's distances, gradients and thumb answer to
+    rounding, whether the hand presses into the grid sphere, touches it or hovers."""
+    hand = load_hand("allegro")
+    params = OptimizeParams()
+    found = 0
+    for seed in range(4):
+        _, geometry, kinematics, configuration, _, sdf = setup(hand, params, gap, 20 + seed, grid_sphere)
+        answers = []
+        for compiled in (True, False):
+            with monkeypatch.context() as patch:
+                patch.setattr(kernels, "AVAILABLE", compiled)
+                answers.append(PenetrationTask(geometry, kinematics, sdf, params).object_queries(configuration))
+        got, want = answers
+        np.testing.assert_array_equal(got["samples_idx"], want["samples_idx"])
+        for name in ("samples", "dist", "grad"):
+            np.testing.assert_allclose(got[name], want[name], rtol=0, atol=1e-12)
+        assert (got["thumb"] is None) == (want["thumb"] is None)
+        if want["thumb"] is not None:
+            for a, b in zip(got["thumb"], want["thumb"]):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        found += len(want["samples_idx"])
+    assert found > 0
