@@ -207,6 +207,7 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
                       + (centre[j, 2] - group_centre[q, 2]) ** 2)
         group_radius[q] = max(group_radius[q], off + seg_half[j] + seg_radius[j])
     near_group = np.empty(n_groups, dtype=np.bool_)
+    first_values = np.empty((1, 4))
     count = 0
     for i in range(n):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
@@ -231,6 +232,18 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
             seg[j] = np.sqrt(ex * ex + ey * ey + ez * ez)
             upper = min(upper, seg[j])
         bound = min(upper + 2.0 * margin, reach[i] + margin)
+        # The part of least segment distance first: its exact distance bounds the point's
+        # best, so parts whose lower bound exceeds best + 2 margin (never kept) are skipped
+        # without their exact distance. The kept pairs and their order do not change.
+        nearest_j = -1
+        for j in range(g):
+            if seg[j] == upper and seg[j] - seg_radius[j] <= bound:
+                nearest_j = j
+                break
+        if nearest_j >= 0:
+            pair_world(geom_xpos, geom_xmat, geom_ids[nearest_j], types[nearest_j], sizes[nearest_j],
+                       px, py, pz, first_values, 0)
+            bound = min(bound, first_values[0, 0] + 2.0 * margin)
         if count + g > capacity:
             capacity = 2 * capacity + g
             point_out = _grown_int(point_out, count, capacity)
@@ -241,13 +254,18 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
         first = count
         best = np.inf
         for j in range(g):
-            if seg[j] - seg_radius[j] <= bound:
+            if j == nearest_j:
+                for k in range(4):
+                    values[count, k] = first_values[0, k]
+            elif seg[j] - seg_radius[j] <= bound:
                 pair_world(geom_xpos, geom_xmat, geom_ids[j], types[j], sizes[j], px, py, pz,
                            values, count)
-                best = min(best, values[count, 0])
-                point_out[count] = i
-                column_out[count] = j
-                count += 1
+            else:
+                continue
+            best = min(best, values[count, 0])
+            point_out[count] = i
+            column_out[count] = j
+            count += 1
         keep_below = min(best + 2.0 * margin, reach[i] + margin)
         kept = first
         for r in range(first, count):
@@ -643,3 +661,26 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     used = count + 1 if thumb_near else count
     values, flags = grid_query(table, shape, origin, spacing, points[:used], band)
     return False, index[:count].copy(), points[:count].copy(), thumb_near, values, flags
+
+
+@_compile
+def moved_beyond(geom_xpos, geom_xmat, geom_ids, reference_pos, reference_mat, bound_radius, margin):
+    """True if some geom has moved by more than ``margin`` since the reference poses
+    (``tasks.ContactTask._moved_since``): centre shift + bounding radius x rotation angle.
+
+    Args:
+        reference_pos: (G, 3) geom centres then; reference_mat: (G, 3, 3) their rotations.
+    """
+    for j in range(len(geom_ids)):
+        geom = geom_ids[j]
+        shift = np.sqrt((geom_xpos[geom, 0] - reference_pos[j, 0]) ** 2
+                        + (geom_xpos[geom, 1] - reference_pos[j, 1]) ** 2
+                        + (geom_xpos[geom, 2] - reference_pos[j, 2]) ** 2)
+        trace = 0.0
+        for a in range(3):
+            for b in range(3):
+                trace += geom_xmat[geom, 3 * a + b] * reference_mat[j, a, b]
+        cos = min(max((trace - 1.0) / 2.0, -1.0), 1.0)
+        if shift + bound_radius[j] * np.arccos(cos) > margin:
+            return True
+    return False

@@ -112,11 +112,11 @@ class GraspOptimizer:
         self.penetration_task = PenetrationTask(hand, self.kinematics, object_sdf, params)
         self.self_task = SelfCollisionTask(hand, self.kinematics, params)
         self.tasks = [self.contact_task, self.thumb_task, self.penetration_task, self.self_task]
-        self.limits: list[mink.Limit] = [
-            mink.ConfigurationLimit(model),
-            StepLimit(model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)]
+        step_limit = StepLimit(model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)
+        self.limits: list[mink.Limit] = [mink.ConfigurationLimit(model), step_limit]
         if params.penetration_limit:
-            self.limits.append(PenetrationLimit(self.penetration_task, self.contact_task, params))
+            self.limits.append(PenetrationLimit(self.penetration_task, self.contact_task, params,
+                                                step_bound=step_limit.bound))
         self.constraints = ([mink.EqualityConstraintTask(model, cost=params.coupling_cost)]
                             if model.neq > 0 else [])
         limited = model.jnt_limited.astype(bool) & np.isin(model.jnt_type, (2, 3))
@@ -141,6 +141,18 @@ class GraspOptimizer:
         part_dist = self.contact_task.state(self.configuration)["dist"]
         depth = max(hand_depth, -part_dist.min(initial=0.0), 0.0)
         return 1e3 * depth
+
+    def scores(self) -> tuple[float, float, float]:
+        """(:meth:`objective`, :meth:`true_objective`, :meth:`penetration_mm`) at the current
+        q from one state lookup per task (the same sums, in the same order)."""
+        configuration = self.configuration
+        states = [task.state(configuration) for task in self.tasks]
+        frozen = sum(float(state["error"] @ state["error"] + state.get("constant", 0.0)) for state in states)
+        true = sum(float(state.get("true_value", float(state["error"] @ state["error"]))) for state in states)
+        hand_depth = states[self.tasks.index(self.penetration_task)]["depth"]
+        part_dist = states[self.tasks.index(self.contact_task)]["dist"]
+        depth = max(hand_depth, -part_dist.min(initial=0.0), 0.0)
+        return float(frozen), float(true), 1e3 * depth
 
     def clip_to_limits(self, qpos: np.ndarray) -> np.ndarray:
         """A copy of qpos with hinge/slide joints inside their ranges (mink needs it)."""
@@ -180,9 +192,7 @@ class GraspOptimizer:
                 velocity = None
             if velocity is not None:
                 configuration.update(configuration.integrate(velocity, 1.0))
-                trial = self.objective()
-                true_trial = self.true_objective()
-                depth = self.penetration_mm()
+                trial, true_trial, depth = self.scores()
                 # Refused like an increase: a step that pushes the hand into the object.
                 if depth > max(depth_bound_mm, depth_now):
                     trial = np.inf

@@ -656,6 +656,9 @@ class ContactTask(_ResidualTask):
     def _moved_since(self, candidates: "_CandidatePairs", data: mujoco.MjData) -> bool:
         """True if some part has moved by more than the margin since ``candidates`` were made."""
         hand = self.hand
+        if kernels.AVAILABLE:
+            return kernels.moved_beyond(data.geom_xpos, data.geom_xmat, hand.geom_ids, candidates.reference_pos,
+                                        candidates.reference_mat, hand.bound_radius, self.margin)
         shift = np.linalg.norm(data.geom_xpos[hand.geom_ids] - candidates.reference_pos, axis=1)
         rot = data.geom_xmat[hand.geom_ids].reshape(-1, 3, 3)
         cos = (np.einsum("gij,gij->g", rot, candidates.reference_mat) - 1.0) / 2.0
@@ -1024,12 +1027,17 @@ class PenetrationLimit(mink.Limit):
     CollisionAvoidanceLimit does for geom pairs.
     """
 
-    def __init__(self, penetration: PenetrationTask, contact: ContactTask, params: OptimizeParams):
+    def __init__(self, penetration: PenetrationTask, contact: ContactTask, params: OptimizeParams,
+                 step_bound: np.ndarray | None = None):
         self.penetration = penetration
         self.contact = contact
         self.allowance = params.penetration_allowance_m
         self.margin = params.penetration_margin_m
         self.bound = max(params.max_penetration_m, params.penetration_allowance_m)
+        self.step_bound = None if step_bound is None else np.asarray(step_bound, dtype=float)
+        """(nv,) box |dq_i| <= step_bound_i that the QP also holds (:class:`StepLimit`), or
+        None. A row that no step inside the box can violate is left out: it cannot change
+        the QP's solution, and most rows of points near the margin are such rows."""
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> mink.Constraint:
         del dt  # a position-level limit
@@ -1057,9 +1065,14 @@ class PenetrationLimit(mink.Limit):
         # its medial axis and rows there would freeze the step; the penalty task pulls
         # them out. dq = 0 stays feasible (h >= 0).
         keep = dist >= -self.bound
+        h = np.maximum(dist + self.allowance, 0.0)
+        if self.step_bound is not None:
+            # max over the box of G dq is |G| @ step_bound: rows with h above it (with a
+            # relative slack for rounding) hold for every step the box allows.
+            keep &= h <= 1.001 * (np.abs(G) @ self.step_bound)
         if not keep.any():
             return mink.Constraint()
-        return mink.Constraint(G=G[keep], h=np.maximum(dist[keep] + self.allowance, 0.0))
+        return mink.Constraint(G=G[keep], h=h[keep])
 
 
 def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
@@ -1157,6 +1170,8 @@ class StepLimit(mink.Limit):
             adr = model.jnt_dofadr[joint]
             bound[adr:adr + 3] = palm_translation_m
             bound[adr + 3:adr + 6] = palm_rotation_rad
+        self.bound = bound
+        """(nv,) the box's half-widths."""
         eye = np.eye(model.nv)
         self._constraint = mink.Constraint(G=np.vstack([eye, -eye]), h=np.concatenate([bound, bound]))
 

@@ -24,6 +24,7 @@ from pipeline.tasks import (
     PenetrationLimit,
     PenetrationTask,
     SelfCollisionTask,
+    StepLimit,
     ThumbContactTask,
     self_collision_pairs,
 )
@@ -438,3 +439,24 @@ def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypa
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
         found += len(want["samples_idx"])
     assert found > 0
+
+
+def test_rows_the_step_box_implies_are_left_out_without_changing_the_step(hand):
+    """PenetrationLimit with the trust region's box drops only rows that no step inside
+    the box can violate: fewer rows, and the QP step is the one with every row."""
+    params = OptimizeParams()
+    rng, geometry, kinematics, configuration, qpos, sdf = setup(hand, params, -0.002, 3)
+    task = PenetrationTask(geometry, kinematics, sdf, params)
+    contact_task = ContactTask(geometry, kinematics, ContactPoints.select(sphere_contact_map(2048, rng), params, 0),
+                               params)
+    box = StepLimit(hand.model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)
+    full = PenetrationLimit(task, contact_task, params)
+    culled = PenetrationLimit(task, contact_task, params, step_bound=box.bound)
+    rows_full = full.compute_qp_inequalities(configuration, 1.0)
+    rows_culled = culled.compute_qp_inequalities(configuration, 1.0)
+    assert 0 < len(rows_culled.h) < len(rows_full.h)
+    steps = [mink.solve_ik(configuration, [task, contact_task], 1.0, "daqp", damping=1e-3,
+                           limits=[box, limit]) for limit in (full, culled)]
+    np.testing.assert_allclose(steps[1], steps[0], rtol=0, atol=1e-10)
+    # The left-out rows hold at the step found.
+    assert np.all(rows_full.G @ steps[1] <= rows_full.h + 1e-9)
