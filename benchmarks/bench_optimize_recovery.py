@@ -11,8 +11,11 @@ Start sizes (``PERTURBATIONS``): the issue's (palm up to 2 cm and 20 deg, joint 
 0.1 rad), the same followed by basin hopping (more search: does a lower L lead back to the
 demonstration?), half and a quarter of it (the basin of convergence), joint noise alone (does
 the map pin the palm down?) and the demonstration itself (is the demonstration the
-objective's optimum?). Every trial runs once per objective variant of ``VARIANTS`` on the
-same starts. Each failure is classed as stuck (never left the start), a local minimum (L
+objective's optimum?). Every trial runs once per variant of ``VARIANTS`` (objective and
+optimizer) on the same starts; "drive-out" is ``pipeline.recovery.PenetratingStartOptimizer``
+(a start deeper than 2 mm is first driven out of the object, then the stage's optimizer
+runs). The table also counts the starts deeper than the stage's 2 mm bound and the results
+still deeper than it. Each failure is classed as stuck (never left the start), a local minimum (L
 above ten times L at the demonstration) or another optimum (L as low as the
 demonstration's, elsewhere). Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
 """
@@ -36,16 +39,19 @@ from pipeline.recovery import OUTCOMES, Perturbation, RecoveryCriterion, TrialRe
 ROOT = Path(__file__).resolve().parent.parent
 OBJECT = "mug"
 HANDS = ("human20", "allegro", "barrett")
-TRIALS = int(os.environ.get("RECOVERY_TRIALS", 50))
+TRIALS = int(os.environ.get("RECOVERY_TRIALS", "50"))
 TRUTH_STARTS = 10
 WORKERS = 2
+# The demo map's own contact definition: attractive = within 5 mm of the hand, so
+# attraction is satisfied within 5 mm and repulsion keeps parts 5 mm off.
+BAND = {"attract_tolerance_m": 0.005, "repulse_distance_m": 0.005}
 VARIANTS = {
-    "paper (tolerance 0)": {},
-    # The demo map's own contact definition: attractive = within 5 mm of the hand, so
-    # attraction is satisfied within 5 mm and repulsion keeps parts 5 mm off.
-    "contact band 5 mm (d_r 5 mm)": {"attract_tolerance_m": 0.005, "repulse_distance_m": 0.005},
+    "paper (tolerance 0)": ({}, False),
+    "contact band 5 mm (d_r 5 mm)": (BAND, False),
+    "contact band 5 mm, drive-out": (BAND, True),
 }
-"""Objective variants run on the same trials (OptimizeParams overrides)."""
+"""Variants run on the same trials: (OptimizeParams overrides, drive a penetrating start
+out first with ``PenetratingStartOptimizer``)."""
 ISSUE = Perturbation()
 HOPS = 16
 PERTURBATIONS = {
@@ -58,6 +64,8 @@ PERTURBATIONS = {
 }
 """Start sizes: (perturbation, basin hops after the first optimization)."""
 CRITERION = RecoveryCriterion()
+BOUND_MM = 2.0
+"""The stage's penetration bound (OptimizeParams.max_penetration_m), millimetres."""
 
 _CACHE: dict = {}
 
@@ -68,18 +76,20 @@ def trial(task: tuple) -> TrialResult:
     from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
     from pipeline.params import OptimizeParams
-    from pipeline.recovery import demo_contact_map, run_trial
+    from pipeline.recovery import PenetratingStartOptimizer, demo_contact_map, run_trial
     from pipeline.tasks import ContactPoints, HandGeometry
 
     hand_name, prepare_dir, demo, start, variant, hops = task
+    overrides, drive_out = VARIANTS[variant]
     if (hand_name, variant) not in _CACHE:
         hand = load_hand(hand_name)
-        params = dataclasses.replace(OptimizeParams(), **VARIANTS[variant])
+        params = dataclasses.replace(OptimizeParams(), **overrides)
         _CACHE[hand_name, variant] = (hand, PreparedObject.load(Path(prepare_dir)), params,
                                       HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[hand_name, variant]
     contact_map = demo_contact_map(obj, hand, demo)
-    optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
+    optimizer_type = PenetratingStartOptimizer if drive_out else GraspOptimizer
+    optimizer = optimizer_type(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
     return run_trial(optimizer, hand, demo, start, hops=hops, rng=np.random.default_rng(1))
 
 
@@ -120,6 +130,7 @@ def main() -> None:
         rows.append([hand_name, variant, kind, len(r),
                      f"{100 * outcomes.count('recovered') / len(r):.0f} %",
                      *[outcomes.count(o) for o in OUTCOMES[1:]],
+                     sum(res.start_depth_mm > BOUND_MM for res in r), sum(res.penetration_mm > BOUND_MM for res in r),
                      float(np.median([res.palm_mm for res in r])), float(np.median([res.angle_deg for res in r])),
                      float(np.median([res.joint_rms_rad for res in r])),
                      float(np.median([res.iterations for res in r]))])
@@ -134,11 +145,13 @@ thumb point nearest the surface are the demonstrations. Success: palm within
 (goal: >= 90 % at the issue's start size). Failures: *stuck* = the optimizer never left the
 start, *local min* = it ended with L above ten times L at the demonstration, *other optimum* =
 it ended with L as low as the demonstration's but elsewhere (the map does not determine the
-pose to within the criterion). Basin hops: the best grasp so far is kicked by half the issue's
+pose to within the criterion). Depths are the optimizer's measure (hand samples inside the
+object, contact points inside hand parts); "drive-out" counts the QP solves of both phases. Basin hops: the best grasp so far is kicked by half the issue's
 perturbation and optimized again, keeping a lower L ({HOPS} times; the demonstration never
 enters the search). Total {time.perf_counter() - started:.0f} s with {WORKERS} workers.
 
-{markdown_table(["hand", "objective", "start", "trials", "success", "stuck", "local min", "other optimum",
+{markdown_table(["hand", "variant", "start", "trials", "success", "stuck", "local min", "other optimum",
+                 f"starts > {BOUND_MM:g} mm deep", f"results > {BOUND_MM:g} mm deep",
                  "median palm error mm", "median angle deg", "median joint RMS rad", "median iterations"], rows)}
 """
     path = write_report("optimize_recovery", "optimize: recovery of a demonstrated grasp", body)

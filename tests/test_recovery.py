@@ -1,0 +1,148 @@
+"""Recovery trials (pipeline.recovery): the start perturbation keeps to its sizes, the
+object-surface penetration term has the right Jacobian, a start that penetrates the object
+is driven out of it, and a start that does not is optimized exactly as the stage does."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import mink
+import numpy as np
+import pytest
+from test_tasks import finite_difference, hand_near_sphere, sphere_contact_map
+
+from pipeline.hands import load_hand
+from pipeline.objects import PreparedObject, prepare_object
+from pipeline.optimize import GraspOptimizer, grasp_qpos
+from pipeline.params import OptimizeParams, PrepareParams, SampleParams
+from pipeline.recovery import (
+    PenetratingStartOptimizer,
+    Perturbation,
+    SurfaceInsideTask,
+    demo_contact_map,
+    perturb,
+    pose_error,
+    thumb_touching_demos,
+)
+from pipeline.sample import sample_grasps
+from pipeline.tasks import ContactPoints, HandGeometry, Kinematics
+
+ROOT = Path(__file__).resolve().parent.parent
+BAND = OptimizeParams(attract_tolerance_m=0.005, repulse_distance_m=0.005)
+"""The demo map's own contact definition (5 mm), as the recovery benchmark uses it."""
+
+
+@pytest.fixture(scope="module")
+def mug(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mug") / "prepare"
+    prepare_object(ROOT / "objects" / "mug" / "mesh.obj", "mug", out, PrepareParams())
+    return PreparedObject.load(out)
+
+
+@pytest.fixture(scope="module")
+def barrett_demos(mug, tmp_path_factory):
+    """Barrett grasps of the mug from the sample stage (within its 2 mm bound), (8, nq)."""
+    hand = load_hand("barrett")
+    params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_rounds=1)
+    grasps = sample_grasps(mug, hand, tmp_path_factory.mktemp("D"), params, seed=0)
+    return hand, thumb_touching_demos(mug, hand, grasp_qpos(hand, grasps), 8)
+
+
+def test_perturb_keeps_to_its_sizes():
+    """Palm shift <= 2 cm, palm turn <= 20 deg, joints inside their limits, and the draws
+    spread over the range (not all at zero)."""
+    hand = load_hand("allegro")
+    demo = hand.qpos(np.zeros(3), np.array([1.0, 0, 0, 0]),
+                     hand.joints_from_dofs(0.5 * (hand.dof_lower + hand.dof_upper)))
+    rng = np.random.default_rng(3)
+    errors = np.array([pose_error(hand, perturb(hand, demo, rng), demo) for _ in range(200)])
+    assert errors[:, 0].max() <= 20.0 + 1e-9 and errors[:, 1].max() <= 20.0 + 1e-6
+    assert errors[:, 0].max() > 15.0 and errors[:, 1].max() > 15.0
+    assert 0.05 < np.median(errors[:, 2]) < 0.15  # joint noise 0.1 rad per DOF, clipped
+    start = perturb(hand, demo, rng)
+    dofs = hand.dofs_from_joints(start[hand.joint_qpos_adr])
+    assert np.all(dofs >= hand.dof_lower - 1e-12) and np.all(dofs <= hand.dof_upper + 1e-12)
+
+
+@pytest.mark.parametrize("hand_name", ["barrett", "human20"])
+def test_surface_inside_task_jacobian_matches_finite_differences(hand_name):
+    """Hand pressed 1 cm into a sphere: object-surface points inside hand parts get the
+    residual sqrt(lambda_i) SDF_k(p) < 0, and its analytic rows match central differences."""
+    hand = load_hand(hand_name)
+    params = OptimizeParams()
+    geometry = HandGeometry.from_hand(hand, params)
+    checked = 0
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        kinematics = Kinematics(hand.model, geometry.geom_body)
+        configuration = mink.Configuration(hand.model)
+        qpos = hand_near_sphere(hand, -0.01, rng)
+        configuration.update(qpos)
+        contact = ContactPoints.select(sphere_contact_map(2048, rng), params, seed)
+        task = SurfaceInsideTask(geometry, kinematics, contact, params)
+        error = task.compute_error(configuration)
+        numeric = finite_difference(task, configuration, qpos)
+        if error.size == 0 or numeric is None:
+            continue
+        assert np.all(error < 0.0)
+        assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
+        checked += error.size
+    assert checked > 20, "too few contact points inside hand parts to test the Jacobian"
+
+
+def _penetrating_starts(mug, hand, demos, count):
+    """(demo, start, optimizer input) triples whose start is deeper than 2 mm."""
+    rng = np.random.default_rng(0)
+    geometry = HandGeometry.from_hand(hand, BAND)
+    found = []
+    for demo in demos:
+        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
+        for _ in range(4):
+            start = perturb(hand, demo, rng)
+            probe = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+            probe.configuration.update(probe.clip_to_limits(start))
+            if probe.penetration_mm() > 2.0:
+                found.append((geometry, contact, start, probe.penetration_mm()))
+                break
+        if len(found) == count:
+            break
+    return found
+
+
+def test_penetrating_start_is_driven_out_of_the_object(mug, barrett_demos):
+    """Eight issue-size starts deeper than the 2 mm bound (mostly the mug's wall through a
+    finger or the palm): with the drive-out phase at least half end within the bound, more
+    than with the stage's optimizer alone, which leaves most of them in the object."""
+    hand, demos = barrett_demos
+    starts = _penetrating_starts(mug, hand, demos, 8)
+    assert len(starts) == 8
+    driven, stage_only = [], []
+    for geometry, contact, start, depth in starts:
+        result = PenetratingStartOptimizer(geometry, contact, mug.sdf, BAND).optimize(start)
+        driven.append(result.penetration_mm)
+        stage_only.append(GraspOptimizer(geometry, contact, mug.sdf, BAND).optimize(start).penetration_mm)
+    assert sum(d <= 2.0 for d in driven) >= 4, driven
+    assert sum(d <= 2.0 for d in driven) > sum(d <= 2.0 for d in stage_only), (driven, stage_only)
+
+
+def test_start_within_the_bound_is_optimized_as_the_stage_does(mug, barrett_demos):
+    """A start within 2 mm (every grasp the sample stage emits) skips the drive-out phase:
+    the same grasp, residual and iteration count as GraspOptimizer, bitwise."""
+    hand, demos = barrett_demos
+    geometry = HandGeometry.from_hand(hand, BAND)
+    rng = np.random.default_rng(1)
+    compared = 0
+    for demo in demos:
+        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
+        start = perturb(hand, demo, rng, Perturbation(0.002, 2.0, 0.01))
+        stage = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+        stage.configuration.update(stage.clip_to_limits(start))
+        if stage.penetration_mm() > 2.0:
+            continue
+        expected = stage.optimize(start)
+        got = PenetratingStartOptimizer(geometry, contact, mug.sdf, BAND).optimize(start)
+        assert np.array_equal(got.qpos, expected.qpos)
+        assert got.residual == expected.residual and got.iterations == expected.iterations
+        compared += 1
+    assert compared >= 3
