@@ -684,3 +684,56 @@ def moved_beyond(geom_xpos, geom_xmat, geom_ids, reference_pos, reference_mat, b
         if shift + bound_radius[j] * np.arccos(cos) > margin:
             return True
     return False
+
+
+@_compile
+def contact_terms(index, dist, grad, attractive, normals, tau_n, gate_band_cos, line_radius, repulse_distance,
+                  attract_distance, tolerance):
+    """The per-point part of ``tasks.ContactTask._geometry`` (the gates of ``_gates``).
+
+    Args:
+        index, dist, grad: (P,), (P,), (P, 3) points in reach, their nearest part's
+            distance and gradient.
+        attractive, normals: (N,), (N, 3) labels and normals of all contact points.
+        The rest: the parameters of the same names (metres; tau_n and gate_band_cos in |cos|).
+
+    Returns:
+        true_gate (P,): repulsive gate s in [0, 1] (0 for attractive points);
+        pulling (A,): rows (into index) of attractive points with a residual;
+        attract (A,): their residual SDF - clip(SDF, 0, tolerance);
+        reached: attractive points within attract_distance;
+        attract_sq, push_sq: sum of attract**2 and of (s (d_r - SDF))**2 over pushing points.
+    """
+    p = len(index)
+    true_gate = np.zeros(p)
+    pulling = np.empty(p, dtype=np.int64)
+    attract = np.empty(p)
+    count = 0
+    reached = 0
+    attract_sq = 0.0
+    push_sq = 0.0
+    for r in range(p):
+        i = index[r]
+        d = dist[r]
+        if attractive[i]:
+            if d < attract_distance:
+                reached += 1
+                if not (d >= 0.0 and d <= tolerance):
+                    residual = d - min(max(d, 0.0), tolerance)
+                    pulling[count] = r
+                    attract[count] = residual
+                    attract_sq += residual * residual
+                    count += 1
+            continue
+        if not d < repulse_distance:
+            continue
+        cos = abs(grad[r, 0] * normals[i, 0] + grad[r, 1] * normals[i, 1] + grad[r, 2] * normals[i, 2])
+        off_line = abs(d) * np.sqrt(min(max(1.0 - cos * cos, 0.0), 1.0))
+        s_cos = min(max((cos - tau_n) / gate_band_cos, 0.0), 1.0)
+        s_line = min(max((line_radius - off_line) / (0.25 * line_radius), 0.0), 1.0)
+        gate = s_cos * s_line
+        true_gate[r] = gate
+        if gate > 0.0:
+            push = gate * (repulse_distance - d)
+            push_sq += push * push
+    return true_gate, pulling[:count].copy(), attract[:count].copy(), reached, attract_sq, push_sq

@@ -734,9 +734,23 @@ class ContactTask(_ResidualTask):
         params = self.params
         index, dist, column, grad = self.nearest(configuration.data)
         attractive = np.take(self.contact.attractive, index)
-        true_gate = self._gates(index, dist, grad, attractive)
         d_a, d_r = self.hand.attract_distance_m, params.repulse_distance_m
         tol = params.attract_tolerance_m
+        d_park = d_a - tol
+        if kernels.AVAILABLE:
+            # The same terms in one compiled pass (the sums of squares in point order).
+            true_gate, pulling, attract, reached, attract_sq, push_sq = kernels.contact_terms(
+                index, dist, grad, self.contact.attractive, self.contact.normals, params.tau_n,
+                params.gate_band_cos, params.repulse_line_radius_m, d_r, d_a, tol)
+            parked = self.n_attractive - reached
+            self._nearest_value = {
+                "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": ~attractive,
+                "true_gate": true_gate, "pulling": pulling, "attract": attract,
+                "constant": float(self.sqrt_w_a**2 * parked * d_park**2),
+                "true_value": float(self.sqrt_w_a**2 * (attract_sq + parked * d_park**2) + self.sqrt_w_r**2 * push_sq)}
+            self._nearest_key = key
+            return self._nearest_value
+        true_gate = self._gates(index, dist, grad, attractive)
         reached = attractive & (dist < d_a)
         # A point touched within the tolerance band [0, tol] is satisfied (no row).
         satisfied = reached & (dist >= 0.0) & (dist <= tol)
@@ -747,7 +761,6 @@ class ContactTask(_ResidualTask):
         # Attractive points farther than d_a (or out of every part's reach) add
         # w_a (d_a - tol)^2, the residual's value at d_a, so L does not jump there.
         parked = self.n_attractive - int(np.count_nonzero(reached))
-        d_park = d_a - tol
         repulsive = ~attractive
         true_push = repulsive & (true_gate > 0.0)
         true_value = float(self.sqrt_w_a**2 * (np.sum(attract ** 2) + parked * d_park**2)
@@ -872,12 +885,15 @@ class ThumbContactTask(_ResidualTask):
             self._query_value = answer or object_query(self.object_sdf, point, self.exact_sdf)
             self._query_key = key
         dist, grad = self._query_value
+        # One point: plain floats (numpy's per-call cost would dominate), the same arithmetic.
         # Within the attraction tolerance band [0, tol] above the surface the thumb touches.
-        residual = dist - clip_values(dist, 0.0, self.tolerance)
-        true_active = np.abs(dist) < self.hand.attract_distance_m
-        active = true_active if self._frozen is None else np.array([self._frozen])
-        return {"error": self.sqrt_w * residual[active], "point": point[active], "grad": grad[active],
-                "true_value": float(self.sqrt_w**2 * np.sum(residual[true_active] ** 2))}
+        d = float(dist[0])
+        residual = d - min(max(d, 0.0), self.tolerance)
+        true_active = abs(d) < self.hand.attract_distance_m
+        active = true_active if self._frozen is None else self._frozen
+        count = 1 if active else 0
+        return {"error": np.full(count, self.sqrt_w * residual), "point": point[:count], "grad": grad[:count],
+                "true_value": float(self.sqrt_w**2 * residual**2) if true_active else 0.0}
 
     def freeze(self, configuration):
         self.unfreeze()

@@ -460,3 +460,28 @@ def test_rows_the_step_box_implies_are_left_out_without_changing_the_step(hand):
     np.testing.assert_allclose(steps[1], steps[0], rtol=0, atol=1e-10)
     # The left-out rows hold at the step found.
     assert np.all(rows_full.G @ steps[1] <= rows_full.h + 1e-9)
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("tolerance", [0.0, 0.003])
+def test_compiled_contact_terms_equal_the_numpy_ones(hand, tolerance, monkeypatch):
+    """The contact term's gates, pulling rows and true L_grasp from the compiled pass
+    equal the numpy code's (the same rows; values to rounding), near and far from the
+    object, with and without the attraction tolerance band."""
+    params = OptimizeParams(attract_tolerance_m=tolerance)
+    pushing = 0
+    for seed, gap in enumerate((-0.003, 0.002, 0.01)):
+        rng, geometry, kinematics, configuration, _, _ = setup(hand, params, gap, 30 + seed)
+        contact = ContactPoints.select(sphere_contact_map(2048, rng), params, 0)
+        states = []
+        for compiled in (True, False):
+            with monkeypatch.context() as patch:
+                patch.setattr(kernels, "AVAILABLE", compiled)
+                states.append(ContactTask(geometry, kinematics, contact, params).state(configuration))
+        got, want = states
+        np.testing.assert_array_equal(got["selected"], want["selected"])
+        np.testing.assert_allclose(got["error"], want["error"], rtol=0, atol=1e-12)
+        assert got["constant"] == pytest.approx(want["constant"], rel=1e-12)
+        assert got["true_value"] == pytest.approx(want["true_value"], rel=1e-12)
+        pushing += got["selected"].size - got["n_attractive"]
+    assert pushing > 0  # repulsive gates were exercised
