@@ -737,3 +737,133 @@ def contact_terms(index, dist, grad, attractive, normals, tau_n, gate_band_cos, 
             push = gate * (repulse_distance - d)
             push_sq += push * push
     return true_gate, pulling[:count].copy(), attract[:count].copy(), reached, attract_sq, push_sq
+
+
+@_compile
+def contact_residuals(pulling, attract, gate, repulsive, dist, sqrt_w_a, sqrt_w_r, repulse_distance):
+    """Residual rows of ``tasks.ContactTask._evaluate`` under the gates ``gate`` (P,).
+
+    Returns:
+        selected (K,): the pulling rows, then the pushing ones (repulsive, gate > 0);
+        error (K,): sqrt(w_a) * attract, then sqrt(w_r) s (d_r - SDF);
+        sign (K,): the factor of g . J_p in each row's Jacobian (-scale, then +scale).
+    """
+    a = len(pulling)
+    pushing = 0
+    for r in range(len(dist)):
+        if repulsive[r] and gate[r] > 0.0:
+            pushing += 1
+    selected = np.empty(a + pushing, dtype=np.int64)
+    error = np.empty(a + pushing)
+    sign = np.empty(a + pushing)
+    for k in range(a):
+        selected[k] = pulling[k]
+        error[k] = sqrt_w_a * attract[k]
+        sign[k] = -sqrt_w_a
+    k = a
+    for r in range(len(dist)):
+        if repulsive[r] and gate[r] > 0.0:
+            scale = sqrt_w_r * gate[r]
+            selected[k] = r
+            error[k] = scale * (repulse_distance - dist[r])
+            sign[k] = scale
+            k += 1
+    return selected, error, sign
+
+
+@_compile
+def contact_rows(jac_pos, jac_rot, row_of_body, body_pos, geom_body, column, contact_points, index, grad, dist,
+                 selected, sign, margin):
+    """Jacobian rows of ``tasks.ContactTask._jacobian``: ``sign * g . J_p`` of the selected
+    points, and the unsigned rows of the points within ``margin`` (PenetrationLimit's),
+    each point's row computed once.
+
+    Returns:
+        selected_rows (K, nv), near_rows (M, nv) in point order.
+    """
+    p, nv = len(dist), jac_pos.shape[2]
+    wanted = np.zeros(p, dtype=np.bool_)
+    near = 0
+    for r in range(p):
+        if dist[r] < margin:
+            wanted[r] = True
+            near += 1
+    for k in range(len(selected)):
+        wanted[selected[k]] = True
+    row_of = np.full(p, -1, dtype=np.int64)
+    count = 0
+    for r in range(p):
+        if wanted[r]:
+            row_of[r] = count
+            count += 1
+    bodies = np.empty(count, dtype=np.int64)
+    points = np.empty((count, 3))
+    directions = np.empty((count, 3))
+    for r in range(p):
+        u = row_of[r]
+        if u >= 0:
+            bodies[u] = geom_body[column[r]]
+            for c in range(3):
+                points[u, c] = contact_points[index[r], c]
+                directions[u, c] = grad[r, c]
+    rows = projected_rows(jac_pos, jac_rot, row_of_body, body_pos, bodies, points, directions)
+    selected_rows = np.empty((len(selected), nv))
+    for k in range(len(selected)):
+        u = row_of[selected[k]]
+        for j in range(nv):
+            selected_rows[k, j] = sign[k] * rows[u, j]
+    near_rows = np.empty((near, nv))
+    m = 0
+    for r in range(p):
+        if dist[r] < margin:
+            u = row_of[r]
+            for j in range(nv):
+                near_rows[m, j] = rows[u, j]
+            m += 1
+    return selected_rows, near_rows
+
+
+@_compile
+def penetration_rows(rows_hand, dist_hand, rows_object, dist_object, margin, bound, allowance, step_bound):
+    """Rows ``G dq <= h`` of ``tasks.PenetrationLimit``: ``-rows_hand`` (hand samples) and
+    ``rows_object`` (contact points within ``margin``, of the (P,) ``dist_object``), each with
+    ``h = max(SDF + allowance, 0)``; rows deeper than ``bound`` are left out, and so are rows
+    that no step in the box |dq_i| <= step_bound_i can violate (h > 1.001 |G| @ step_bound;
+    no box test if step_bound is empty).
+
+    Returns:
+        G (K, nv), h (K,).
+    """
+    nh, nv = len(dist_hand), rows_hand.shape[1]
+    no = 0
+    for r in range(len(dist_object)):
+        if dist_object[r] < margin:
+            no += 1
+    G = np.empty((nh + no, nv))
+    h = np.empty(nh + no)
+    count = 0
+    o = 0
+    for r in range(nh + len(dist_object)):
+        if r < nh:
+            d = dist_hand[r]
+        else:
+            d = dist_object[r - nh]
+            if not d < margin:
+                continue
+        src = r if r < nh else o
+        if r >= nh:
+            o += 1
+        if not d >= -bound:
+            continue
+        limit = max(d + allowance, 0.0)
+        reach = 0.0
+        for j in range(nv):
+            value = -rows_hand[src, j] if r < nh else rows_object[src, j]
+            G[count, j] = value
+            if len(step_bound):
+                reach += abs(value) * step_bound[j]
+        if len(step_bound) and limit > 1.001 * reach:
+            continue
+        h[count] = limit
+        count += 1
+    return G[:count].copy(), h[:count].copy()

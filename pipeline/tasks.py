@@ -776,6 +776,14 @@ class ContactTask(_ResidualTask):
         geometry = self._geometry(configuration)
         index, dist, pulling = geometry["index"], geometry["dist"], geometry["pulling"]
         gate = geometry["true_gate"] if self._frozen is None else np.take(self._frozen, index)
+        if kernels.AVAILABLE:
+            sel, error, sign = kernels.contact_residuals(
+                pulling, geometry["attract"], gate, geometry["repulsive"], dist, self.sqrt_w_a, self.sqrt_w_r,
+                self.params.repulse_distance_m)
+            return {"error": error, "constant": geometry["constant"],
+                    "true_value": geometry["true_value"], "index": index, "dist": dist,
+                    "column": geometry["column"], "grad": geometry["grad"], "selected": sel,
+                    "n_attractive": pulling.size, "sign": sign}
         pushing = np.flatnonzero(geometry["repulsive"] & (gate > 0.0))
         sel = np.concatenate([pulling, pushing])
         scale = np.concatenate([np.full(pulling.size, self.sqrt_w_a), self.sqrt_w_r * gate[pushing]])
@@ -824,6 +832,14 @@ class ContactTask(_ResidualTask):
         # (within the penetration margin) come from one pass over their union.
         sel = state["selected"]
         margin = self.params.penetration_margin_m
+        if kernels.AVAILABLE:
+            kinematics = self.kinematics
+            selected_rows, near_rows = kernels.contact_rows(
+                kinematics._jac_pos, kinematics._jac_rot, kinematics._row_of_body, configuration.data.xpos,
+                self.hand.geom_body, state["column"], self.contact.points, state["index"], state["grad"],
+                state["dist"], sel, state["sign"], margin)
+            state["near_rows"] = (margin, near_rows)
+            return selected_rows
         near_mask = state["dist"] < margin
         # The sorted union and each member's row in it, by mask and running count
         # (np.union1d sorts and hashes: several times the cost here).
@@ -1072,14 +1088,19 @@ class PenetrationLimit(mink.Limit):
                 self.contact.contact.points[contact_state["index"][near]], contact_state["grad"][near])
         if len(rows_hand) + len(rows_object) == 0:
             return mink.Constraint()
-        G = np.concatenate([-rows_hand, rows_object])
-        dist = np.concatenate([hand_state["near_dist"], contact_state["dist"][near]])
         # A point between the allowance and the acceptance bound deep may not go deeper
         # (h = 0): without a row the step pushed it past the bound and was refused, which
         # was how most refused steps ended (bench_optimize.md). Points deeper than the
         # bound get no row: deep inside, the object's field has opposing gradients across
         # its medial axis and rows there would freeze the step; the penalty task pulls
         # them out. dq = 0 stays feasible (h >= 0).
+        if kernels.AVAILABLE:
+            G, h = kernels.penetration_rows(
+                rows_hand, hand_state["near_dist"], rows_object, contact_state["dist"], self.margin, self.bound,
+                self.allowance, np.zeros(0) if self.step_bound is None else self.step_bound)
+            return mink.Constraint(G=G, h=h) if len(h) else mink.Constraint()
+        G = np.concatenate([-rows_hand, rows_object])
+        dist = np.concatenate([hand_state["near_dist"], contact_state["dist"][near]])
         keep = dist >= -self.bound
         h = np.maximum(dist + self.allowance, 0.0)
         if self.step_bound is not None:

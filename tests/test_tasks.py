@@ -485,3 +485,34 @@ def test_compiled_contact_terms_equal_the_numpy_ones(hand, tolerance, monkeypatc
         assert got["true_value"] == pytest.approx(want["true_value"], rel=1e-12)
         pushing += got["selected"].size - got["n_attractive"]
     assert pushing > 0  # repulsive gates were exercised
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_jacobian_and_limit_rows_equal_the_numpy_ones(hand, monkeypatch):
+    """Contact Jacobian rows and PenetrationLimit's rows (with and without the step box)
+    from the compiled passes equal the numpy code's, row for row."""
+    params = OptimizeParams()
+    rows = 0
+    for seed, gap in enumerate((-0.002, 0.004)):
+        rng, geometry, kinematics, configuration, _, sdf = setup(hand, params, gap, 40 + seed)
+        contact = ContactPoints.select(sphere_contact_map(2048, rng), params, 0)
+        box = StepLimit(hand.model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)
+        answers = []
+        for compiled in (True, False):
+            with monkeypatch.context() as patch:
+                patch.setattr(kernels, "AVAILABLE", compiled)
+                penetration = PenetrationTask(geometry, Kinematics(hand.model, geometry.geom_body), sdf, params)
+                contact_task = ContactTask(geometry, penetration.kinematics, contact, params)
+                jacobian = contact_task.compute_jacobian(configuration)
+                limits = [PenetrationLimit(penetration, contact_task, params, step_bound=bound)
+                          .compute_qp_inequalities(configuration, 1.0) for bound in (None, box.bound)]
+                answers.append((jacobian, [(c.G, c.h) for c in limits]))
+        (jac, limits), (jac_ref, limits_ref) = answers
+        np.testing.assert_allclose(jac, jac_ref, rtol=0, atol=1e-12)
+        for (G, h), (G_ref, h_ref) in zip(limits, limits_ref):
+            assert (G is None) == (G_ref is None)
+            if G_ref is not None:
+                np.testing.assert_allclose(G, G_ref, rtol=0, atol=1e-12)
+                np.testing.assert_array_equal(h, h_ref)
+                rows += len(h_ref)
+    assert rows > 0
