@@ -10,14 +10,15 @@ bundled bottle: wall time, |D|, grasps/s, rejections, palm-centre coverage.
 ``--sweep`` also runs every bundled object x hand with default parameters and writes
 reports/benchmarks/sample_sweep.md (|D|, time, deepest penetration, coverage per pair).
 
-Run: ``.venv/bin/python -m benchmarks.bench_sample [--sweep]``
+Run: ``.venv/bin/python -m benchmarks.bench_sample [--sweep] [--object NAME [--hands a,b]]``
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
-import sys
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -87,16 +88,28 @@ def energy_rates(obj, hand) -> dict[str, float]:
             "max_difference": agree, "compared": int(on_grid.sum())}
 
 
-def stage_run(obj, hand, out: Path) -> dict:
+def stage_run(obj, hand, out: Path, workers: int = 1) -> dict:
     start, cpu_start = time.perf_counter(), time.process_time()
-    grasps = sample_grasps(obj, hand, out, SampleParams(), seed=0)
+    children_start = resource.getrusage(resource.RUSAGE_CHILDREN)
+    grasps = sample_grasps(obj, hand, out, SampleParams(), seed=0, workers=workers)
     seconds = time.perf_counter() - start
+    # The pool's worker processes have been joined when the stage returns: their CPU time is
+    # in RUSAGE_CHILDREN (start-up included).
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    children_s = (children.ru_utime + children.ru_stime) - (children_start.ru_utime + children_start.ru_stime)
     summary = json.loads((out / "sample.json").read_text())
-    # CPU seconds of this process: less inflated than wall time when others share the cores.
-    summary.update({"wall_s": seconds, "cpu_s": time.process_time() - cpu_start,
-                    "grasps_per_s": len(grasps) / seconds,
+    # CPU seconds of this process and its workers: less inflated than wall time when others
+    # share the cores.
+    summary.update({"wall_s": seconds, "cpu_s": time.process_time() - cpu_start + children_s,
+                    "grasps_per_s": len(grasps) / seconds, "grasps_set": grasps,
                     "max_penetration_mm": float(grasps.scores["penetration_mm"].max())})
     return summary
+
+
+def same_grasps(a, b) -> bool:
+    """True when two GraspSets hold bitwise the same grasps."""
+    return (all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("palm_pos", "palm_quat", "joints", "dofs"))
+            and all(np.array_equal(a.scores[k], b.scores[k]) for k in a.scores))
 
 
 def prepare(name: str, root: Path) -> PreparedObject:
@@ -113,30 +126,61 @@ def load_line(start_load: tuple[float, float, float]) -> str:
             f"{os.cpu_count()} cores; above the core count every wall time here is inflated.\n\n")
 
 
+STAGE_HEADER = ["hand", "workers", "|D|", "wall s", "CPU s", "start-up s", "grasps/s", "evals/s", "seeds",
+                "candidates", "rounds", "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
+                "max penetration mm", "coverage 5 cm", "D as 1 worker"]
+
+
+def stage_rows(obj, hand, root: Path) -> list[list]:
+    """The whole stage with 1 and 2 workers back to back, and whether both gave the same D."""
+    rows, first = [], None
+    for workers in (1, 2):
+        s = stage_run(obj, hand, root / f"sample_{obj.name}_{hand.name}_{workers}", workers)
+        first = first or s["grasps_set"]
+        rows.append([hand.name, workers, s["grasps"], s["wall_s"], s["cpu_s"], s["worker_startup_s"],
+                     s["grasps_per_s"], s["energy_evaluations"] / s["wall_s"], s["seeds"], s["candidates"],
+                     s["rounds"], s["rejected_penetration"], s["rejected_self_collision"],
+                     s["rejected_few_contacts"], s["max_penetration_mm"], s["coverage"],
+                     "yes" if same_grasps(first, s["grasps_set"]) else "NO"])
+        print(obj.name, hand.name, f"workers={workers}", s["grasps"],
+              f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU, start-up {s['worker_startup_s']:.1f} s)", flush=True)
+    return rows
+
+
 def main() -> None:
-    sweep = "--sweep" in sys.argv
-    start_load = os.getloadavg()
     hands = sorted(bundled_hands())
+    parser = argparse.ArgumentParser(description="Sampling speed (writes reports/benchmarks/sample.md).")
+    parser.add_argument("--sweep", action="store_true",
+                        help="also every bundled object x hand (reports/benchmarks/sample_sweep.md)")
+    parser.add_argument("--object", default=None,
+                        help=f"time the whole stage (1 and 2 workers) on this bundled object only; prints, "
+                             f"writes no report (objects: {', '.join(bundled_objects())})")
+    parser.add_argument("--hands", default=",".join(hands), help="comma-separated hands (with --object)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of the sweep's runs")
+    args = parser.parse_args()
+    start_load = os.getloadavg()
+    if args.object is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            obj = prepare(args.object, Path(tmp))
+            rows = [row for name in args.hands.split(",") for row in stage_rows(obj, load_hand(name), Path(tmp))]
+        print(load_line(start_load) + markdown_table(STAGE_HEADER, rows))
+        return
+    sweep = args.sweep
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         obj = prepare(OBJECT, root)
-        rate_rows, stage_rows = [], []
+        rate_rows, stage_table = [], []
         for name in hands:
             hand = load_hand(name)
             r = energy_rates(obj, hand)
             rate_rows.append([name, r["batched_per_s"], r["baseline_per_s"],
                               r["batched_per_s"] / r["baseline_per_s"], r["legality_per_s"],
                               r["max_difference"], r["compared"]])
-            s = stage_run(obj, hand, root / f"sample_{name}")
-            stage_rows.append([name, s["grasps"], s["wall_s"], s["cpu_s"], s["grasps_per_s"],
-                               s["energy_evaluations"] / s["wall_s"], s["seeds"], s["candidates"],
-                               s["rounds"],
-                               s["rejected_penetration"], s["rejected_self_collision"],
-                               s["rejected_few_contacts"], s["max_penetration_mm"], s["coverage"]])
-            print(name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)", flush=True)
+            stage_table += stage_rows(obj, hand, root)
         body = (
             load_line(start_load) + f"Object: bundled `{OBJECT}`; default `SampleParams` (first round "
-            f"{SampleParams().n_approach_points} approach points x 4 rolls x 4 distances, "
+            f"{SampleParams().n_approach_points} approach points x 4 rolls x 4 distances in "
+            f"{SampleParams().seed_chunks} chunks with their own random streams, "
             f"{SampleParams().n_steps} annealing steps per chain, each chain lists its best "
             f"{SampleParams().keep_per_seed} + {SampleParams().spare_per_seed} spare unique states, "
             f"top-up rounds until |D| >= {SampleParams().min_grasps}). Goal: D of 2048 grasps in "
@@ -149,18 +193,20 @@ def main() -> None:
             "penetration check of the same batch.\n\n"
             + markdown_table(["hand", "batched evals/s", "baseline evals/s", "speed-up",
                               "legality checks/s", "max |diff|", "compared"], rate_rows)
-            + "\n\n## Whole stage (default parameters)\n\n"
+            + "\n\n## Whole stage (default parameters), 1 and 2 workers\n\n"
+            "Each hand runs the stage with `workers=1` (this process alone) and `workers=2` (this "
+            "process plus one spawned worker; the chunks go to whoever is free) back to back. "
+            "`wall s` includes the worker's start-up; `start-up s`: from starting the pool until "
+            "its worker had imported everything and built its sampler (this process samples "
+            "meanwhile). `CPU s`: this process plus its worker processes (other engineers' jobs "
+            "inflate wall time more than CPU time). `D as 1 worker`: bitwise the same grasps. "
             "`evals/s` counts every contact-energy evaluation of the run over its wall time; "
-            "`CPU s` is the process's CPU time (numpy may use both cores; other engineers' jobs "
-            "inflate wall time more than CPU time). `candidates`: listed states that went through "
+            "`candidates`: listed states that went through "
             "the checks (a palm found too deep before auto-close counts as a penetration "
             "rejection). `max penetration mm`: the deepest point the final check measured in D; "
             "the check proves every grasp's true depth within 2 mm (tests/test_sample.py audits "
             "a whole default D).\n\n"
-            + markdown_table(["hand", "|D|", "wall s", "CPU s", "grasps/s", "evals/s", "seeds",
-                              "candidates", "rounds",
-                              "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
-                              "max penetration mm", "coverage 5 cm"], stage_rows)
+            + markdown_table(STAGE_HEADER, stage_table)
         )
         print(write_report("sample", "Sample: grasps and energy evaluations per second", body))
 
@@ -169,13 +215,15 @@ def main() -> None:
             for name in bundled_objects():
                 sweep_obj = obj if name == OBJECT else prepare(name, root)
                 for hand_name in hands:
-                    s = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}")
+                    s = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}",
+                                  args.workers)
                     rows.append([name, hand_name, s["grasps"], s["wall_s"], s["cpu_s"], s["seeds"],
                                  s["rounds"], s["rejected_penetration"], s["rejected_few_contacts"],
                                  s["max_penetration_mm"], s["coverage"]])
                     print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
                           flush=True)
-            body = (load_line(start_load) + "Every bundled object x hand, default `SampleParams`, seed 0. The stage rejects "
+            body = (load_line(start_load) + f"Every bundled object x hand, default `SampleParams`, seed 0, "
+                    f"`workers={args.workers}` (CPU s: this process and its workers). The stage rejects "
                     "grasps that may be deeper than 2 mm (the check proves the bound on the continuous surfaces: cells of "
                     "the hand geoms and of the object whose samples leave room for a deeper point are split and measured "
                     "again), self-colliding, or touching "

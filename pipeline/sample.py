@@ -19,8 +19,10 @@ again (:meth:`GraspSampler.penetration_check`). Each chain also lists
 auto-close, and a chain that lost grasps to the checks tries its next states while the round
 is short, so fewer seeds reach the target; a chain still gives at most ``keep_per_seed``.
 
-Everything random comes from one ``np.random.default_rng(seed)``, consumed in a fixed order,
-so the same inputs and seed give bitwise the same D.
+Each round's seeds are split into a fixed number of chunks (``seed_chunks``), each with its own
+random stream spawned from ``np.random.SeedSequence(seed)`` and consumed in a fixed order; with
+``workers`` > 1 the chunks also run in spawned worker processes, and they are merged in chunk
+order: the same inputs and seed give bitwise the same D, whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -1507,6 +1509,7 @@ class _Round:
     seed_theta: np.ndarray
     seed_distance: np.ndarray
     counts: dict[str, int]
+    evaluations: int = 0  # contact-energy evaluations the round ran
 
 
 def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarray,
@@ -1672,7 +1675,192 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
                   seed_point[src], seed_theta[src], seed_distance[src], counts)
 
 
-def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed: int) -> GraspSet:
+# --------------------------------------------------------------------------------------------
+# Chunks of seeds and worker processes.
+
+
+def _chunk_sizes(n_points: int, chunks: int) -> list[int]:
+    """Approach points of each of ``chunks`` chunks (as even as possible; empty ones dropped)."""
+    return [size for size in (len(a) for a in np.array_split(np.arange(n_points), chunks)) if size]
+
+
+def _chunk_streams(seed: int, round_index: int, count: int, max_rounds: int) -> list[np.random.SeedSequence]:
+    """The random streams of one round's chunks: fixed by the seed, the round and the chunk,
+    so D does not depend on how many processes run the chunks."""
+    return np.random.SeedSequence(seed).spawn(max_rounds)[round_index].spawn(count)
+
+
+def _merge_rounds(parts: list[_Round]) -> _Round:
+    """One round from its chunks, in chunk order (counts summed)."""
+    fields = [f.name for f in dataclasses.fields(_Round) if f.name not in ("counts", "evaluations")]
+    merged = {name: np.concatenate([getattr(p, name) for p in parts]) for name in fields}
+    counts = {key: sum(p.counts[key] for p in parts) for key in parts[0].counts}
+    return _Round(**merged, counts=counts, evaluations=sum(p.evaluations for p in parts))
+
+
+def _run_chunk_with(sampler: GraspSampler, task: tuple[int, np.random.SeedSequence, int | None]) -> _Round:
+    """One chunk of a round: ``task`` = (approach points, random stream, grasps wanted)."""
+    n_points, stream, wanted = task
+    before = sampler.energy_evaluations
+    result = _sample_round(sampler, n_points, np.random.default_rng(stream), wanted)
+    result.evaluations = sampler.energy_evaluations - before
+    return result
+
+
+_WORKER_SAMPLER: GraspSampler | None = None
+_WORKER_READY_AT = 0.0  # time.time() when this worker's sampler was built
+
+
+def _init_worker(payload: bytes) -> None:
+    """Builds the worker's own sampler once (imports, numba cache load and the sampler's
+    tables are the workers' start-up cost)."""
+    import pickle
+
+    global _WORKER_SAMPLER, _WORKER_READY_AT
+    obj, hand, params = pickle.loads(payload)
+    _WORKER_SAMPLER = GraspSampler(obj, hand, params)
+    _WORKER_READY_AT = time.time()
+
+
+def _worker_chunk(task: tuple[int, np.random.SeedSequence, int | None]) -> tuple[_Round, float]:
+    assert _WORKER_SAMPLER is not None
+    return _run_chunk_with(_WORKER_SAMPLER, task), _WORKER_READY_AT
+
+
+def _portable_object(obj: Any) -> Any:
+    """A copy of the prepared object whose SDF drops its lazily built caches (smaller to send)."""
+    from pipeline.optimize import _portable_sdf
+
+    if dataclasses.is_dataclass(obj) and hasattr(obj, "sdf"):
+        return dataclasses.replace(obj, sdf=_portable_sdf(obj.sdf))
+    return obj
+
+
+class _ChunkRunner:
+    """Runs a round's chunks: here, and with ``workers`` > 1 also in ``workers - 1`` spawned
+    processes that take the next chunk as soon as they are free (this process works on chunks
+    meanwhile, so the workers' start-up overlaps useful work). Results are merged in chunk
+    order, so they do not depend on who ran which chunk.
+    """
+
+    def __init__(self, sampler: GraspSampler, workers: int):
+        self.sampler, self.workers = sampler, max(1, int(workers))
+        self.pool = None
+        self.started_at = 0.0
+        self.ready_at: list[float] = []
+        self.evaluations = 0
+
+    def __enter__(self) -> "_ChunkRunner":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _start_pool(self) -> None:
+        import multiprocessing
+        import pickle
+        from concurrent.futures import ProcessPoolExecutor
+
+        s = self.sampler
+        payload = pickle.dumps((_portable_object(s.obj), s.hand, s.params))
+        self.started_at = time.time()
+        self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_init_worker, initargs=(payload,))
+
+    @property
+    def startup_s(self) -> float:
+        """Seconds from starting the pool until its last worker was ready (0: no pool used)."""
+        return max(self.ready_at) - self.started_at if self.ready_at else 0.0
+
+    def run(self, tasks: list[tuple[int, np.random.SeedSequence, int | None]]) -> _Round:
+        """Runs every chunk of a round; returns their merged result (chunk order)."""
+        results: list[_Round | None] = [None] * len(tasks)
+        if self.workers > 1 and len(tasks) > 1:
+            self._run_shared(tasks, results)
+        else:
+            results = [_run_chunk_with(self.sampler, task) for task in tasks]
+        merged = _merge_rounds(results)
+        self.evaluations += merged.evaluations
+        return merged
+
+    def _run_shared(self, tasks, results) -> None:
+        """Chunks go, in order, to whoever is free: each worker holds one chunk at a time (a
+        feeder thread hands it the next when it returns one), this process takes the others."""
+        import queue
+        import threading
+
+        if self.pool is None:
+            self._start_pool()
+        lock, following, errors = threading.Lock(), [0], []
+
+        def claim() -> int | None:
+            with lock:
+                if following[0] >= len(tasks) or errors:
+                    return None
+                following[0] += 1
+                return following[0] - 1
+
+        def feed() -> None:
+            try:
+                feed_workers()
+            except BaseException as error:  # a broken pool: re-raised by the caller's thread
+                errors.append(error)
+
+        def feed_workers() -> None:
+            finished: queue.Queue = queue.Queue()
+
+            def submit(index: int) -> None:
+                self.pool.submit(_worker_chunk, tasks[index]).add_done_callback(
+                    lambda future: finished.put((index, future)))
+
+            active = 0
+            for _ in range(self.workers - 1):
+                if (index := claim()) is None:
+                    break
+                submit(index)
+                active += 1
+            while active:
+                index, future = finished.get()
+                active -= 1
+                try:
+                    results[index], ready = future.result()
+                    self.ready_at.append(ready)
+                except BaseException as error:  # re-raised by the caller's thread
+                    errors.append(error)
+                    continue
+                if (index := claim()) is not None:
+                    submit(index)
+                    active += 1
+
+        feeder = threading.Thread(target=feed, name="sample-chunk-feeder", daemon=True)
+        feeder.start()
+        try:
+            while (index := claim()) is not None:
+                results[index] = _run_chunk_with(self.sampler, tasks[index])
+        except BaseException as error:
+            errors.append(error)  # no further chunks are handed out
+            raise
+        finally:
+            feeder.join()
+        if errors:
+            raise errors[0]
+        if any(result is None for result in results):  # defensive: every chunk must have run
+            raise RuntimeError("sample: a chunk of seeds was handed out but never ran")
+
+
+def _round_tasks(params: SampleParams, seed: int, round_index: int, n_points: int,
+                 wanted: int | None) -> list[tuple[int, np.random.SeedSequence, int | None]]:
+    """A round of ``n_points`` approach points as ``params.seed_chunks`` chunks, each with its
+    own stream and its share of the grasps the round wants."""
+    sizes = _chunk_sizes(n_points, params.seed_chunks)
+    streams = _chunk_streams(seed, round_index, len(sizes), params.max_rounds)
+    return [(size, stream, None if wanted is None else int(math.ceil(wanted * size / n_points)))
+            for size, stream in zip(sizes, streams)]
+
+
+def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed: int,
+                  workers: int = 1) -> GraspSet:
     """Samples the contact-agnostic grasp set D of one object and hand; writes ``grasps.npz``.
 
     A first round seeds ``n_approach_points`` approach points; while D holds fewer than
@@ -1680,12 +1868,18 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     points as the yield so far says are missing, so that every hand and object reaches the
     target without paying for the worst case everywhere.
 
+    Each round's approach points are split into ``params.seed_chunks`` chunks, each with its
+    own random stream (``np.random.SeedSequence(seed)``, spawned per round and chunk); with
+    ``workers`` > 1 chunks also run in ``workers - 1`` spawned processes. The chunks are
+    merged in chunk order, so D is bitwise the same for any ``workers``.
+
     Args:
         obj: the ``PreparedObject``.
         hand: the ``Hand``.
         out_dir: the stage folder (written: ``grasps.npz``, ``sample.json``).
         params: stage parameters.
         seed: random seed; the same seed gives bitwise the same D.
+        workers: processes that run the chunks (1: this process alone).
 
     Returns:
         The GraspSet D (intent ""), with scores ``contact_energy`` and ``contact_energy_rank``
@@ -1701,23 +1895,24 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     if params.n_approach_points < 1 or not params.roll_angles_deg or not params.approach_distances_m:
         raise InputError("sample: n_approach_points, roll_angles_deg and approach_distances_m must be "
                          "non-empty; set e.g. sample.n_approach_points=80")
-    if params.keep_per_seed < 1 or params.n_steps < 0 or params.max_rounds < 1:
-        raise InputError("sample: keep_per_seed and max_rounds must be >= 1 and n_steps >= 0; "
+    if params.keep_per_seed < 1 or params.n_steps < 0 or params.max_rounds < 1 or params.seed_chunks < 1:
+        raise InputError("sample: keep_per_seed, max_rounds and seed_chunks must be >= 1 and n_steps >= 0; "
                          "set e.g. sample.keep_per_seed=2")
     started = time.perf_counter()
-    rng = np.random.default_rng(seed)
     sampler = GraspSampler(obj, hand, params)
     per_point = params.keep_per_seed * len(params.roll_angles_deg) * len(params.approach_distances_m)
 
-    rounds = [_sample_round(sampler, params.n_approach_points, rng, params.min_grasps)]
-    while len(rounds) < params.max_rounds:
-        have = sum(r.counts["grasps"] for r in rounds)
-        if have >= params.min_grasps:
-            break
-        points_so_far = sum(r.counts["seeds"] for r in rounds) * params.keep_per_seed // per_point
-        grasps_per_point = max(have / max(points_so_far, 1), 1.0)  # >= 1: a bounded next round
-        missing = int(math.ceil(1.1 * (params.min_grasps - have) / grasps_per_point))
-        rounds.append(_sample_round(sampler, max(1, missing), rng, params.min_grasps - have))
+    with _ChunkRunner(sampler, workers) as runner:
+        rounds = [runner.run(_round_tasks(params, seed, 0, params.n_approach_points, params.min_grasps))]
+        while len(rounds) < params.max_rounds:
+            have = sum(r.counts["grasps"] for r in rounds)
+            if have >= params.min_grasps:
+                break
+            points_so_far = sum(r.counts["seeds"] for r in rounds) * params.keep_per_seed // per_point
+            grasps_per_point = max(have / max(points_so_far, 1), 1.0)  # >= 1: a bounded next round
+            missing = int(math.ceil(1.1 * (params.min_grasps - have) / grasps_per_point))
+            rounds.append(runner.run(_round_tasks(params, seed, len(rounds), max(1, missing),
+                                                  params.min_grasps - have)))
 
     def stack(name: str) -> np.ndarray:
         return np.concatenate([getattr(r, name) for r in rounds])
@@ -1743,11 +1938,13 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     out_dir = Path(out_dir)
     grasps.save(out_dir / GRASPS_FILE)
     summary: dict[str, Any] = {"hand": hand.name, "object": obj.name, "seed": seed,
-                               "rounds": len(rounds), "annealing_steps": params.n_steps}
+                               "rounds": len(rounds), "annealing_steps": params.n_steps,
+                               "workers": runner.workers, "seed_chunks": params.seed_chunks}
     for key in rounds[0].counts:
         summary[key] = sum(r.counts[key] for r in rounds)
     summary.update({
-        "energy_evaluations": int(sampler.energy_evaluations), "total_s": total_s,
+        "energy_evaluations": int(runner.evaluations), "total_s": total_s,
+        "worker_startup_s": runner.startup_s,
         "coverage": coverage_fraction(obj.mesh, palm_centres(hand, grasps), params.coverage_radius_m,
                                       params.coverage_samples, seed),
     })

@@ -223,7 +223,7 @@ def sample_stage(ctx: RunContext, name: str, hand_name: str) -> Stage:
         from pipeline.objects import PreparedObject
         from pipeline.sample import sample_grasps
 
-        sample_grasps(PreparedObject.load(prepare.folder), hand, out, params, seed=ctx.seed)
+        sample_grasps(PreparedObject.load(prepare.folder), hand, out, params, seed=ctx.seed, workers=ctx.workers)
 
     return Stage(
         name="sample", label=f"{name} / {hand.name}", folder=folder, build=build,

@@ -8,6 +8,8 @@ with hand surface points against the object's ObjectSDF; contact with the same o
 from __future__ import annotations
 
 import dataclasses
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -301,6 +303,40 @@ def test_same_seed_gives_bitwise_the_same_D(prepared, tmp_path):
         assert np.array_equal(first.extra[key], second.extra[key]), key
     assert (tmp_path / "a" / "grasps.npz").read_bytes() == (tmp_path / "b" / "grasps.npz").read_bytes()
     assert not np.array_equal(first.extra["seed_point"][:1], other.extra["seed_point"][:1])
+
+
+def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path):
+    """The seeds' chunks and their streams do not depend on the worker count: a spawned worker
+    process running some of the chunks changes nothing in D or in the written file."""
+    hand = load_hand("barrett")
+    params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=40, n_steps=15)
+    alone = sample_grasps(prepared, hand, tmp_path / "one", params, seed=5, workers=1)
+    shared = sample_grasps(prepared, hand, tmp_path / "two", params, seed=5, workers=2)
+    assert len(alone) >= 40
+    for name in ("palm_pos", "palm_quat", "joints", "dofs"):
+        assert np.array_equal(getattr(alone, name), getattr(shared, name)), name
+    for key in alone.scores:
+        assert np.array_equal(alone.scores[key], shared.scores[key]), key
+    assert (tmp_path / "one" / "grasps.npz").read_bytes() == (tmp_path / "two" / "grasps.npz").read_bytes()
+    summary = json.loads((tmp_path / "two" / "sample.json").read_text())
+    assert summary["workers"] == 2 and summary["worker_startup_s"] > 0.0  # a worker did run chunks
+    once = json.loads((tmp_path / "one" / "sample.json").read_text())
+    for key in ("seeds", "candidates", "energy_evaluations", "rejected_penetration", "rejected_few_contacts"):
+        assert summary[key] == once[key], key
+
+
+def test_seed_chunks_split_every_round_into_fixed_streams():
+    """Chunk sizes cover the round's points; streams depend on seed, round and chunk only."""
+    from pipeline.sample import _chunk_sizes, _chunk_streams
+
+    assert _chunk_sizes(80, 4) == [20, 20, 20, 20]
+    assert _chunk_sizes(3, 4) == [1, 1, 1] and sum(_chunk_sizes(37, 4)) == 37
+    first = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 1, 4, 4)]
+    again = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 1, 4, 4)]
+    other_round = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 2, 4, 4)]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert not any(np.array_equal(a, b) for a, b in zip(first, other_round))
+    assert not np.array_equal(first[0], first[1])
 
 
 def test_auto_close_brings_fingers_to_the_surface(prepared):

@@ -38,6 +38,12 @@ class SampleParams:
     new approach points as the yield so far says are missing."""
     max_rounds: int = 4
     """Upper bound on the number of seeding rounds."""
+    seed_chunks: int = 4
+    """Each round's approach points are split into this many chunks, each annealed, closed
+    and checked with its own random stream (spawned from the seed per round and chunk), in
+    as many processes as the stage is given workers. Fixed, not the worker count, so that D
+    does not depend on it; 4 keeps 2 processes busy (this one works while a worker starts)
+    while each chunk's batch (320 chains in the first round) stays large for numpy."""
     roll_angles_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     """Roll about the approach vector (paper)."""
     approach_distances_m: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03)
