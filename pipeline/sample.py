@@ -39,6 +39,7 @@ import mujoco
 import numpy as np
 from scipy import ndimage
 
+from pipeline import sample_kernels
 from pipeline.errors import HandCardError, InputError
 from pipeline.grasps import GraspSet
 from pipeline.io import write_json
@@ -640,13 +641,32 @@ class HandPoints:
 # Fast queries of the object's signed-distance grid.
 
 
+def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 0.0) -> np.ndarray:
+    """``ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)``, bitwise.
+
+    Points strictly inside the grid's cells go to the compiled kernel (the same arithmetic,
+    several times faster); the others -- on or beyond a face, where the mode decides -- to scipy.
+
+    Args:
+        values: (nx, ny, nz) float64 C-contiguous grid.
+        coords: (N, 3) grid coordinates.
+    """
+    if not sample_kernels.AVAILABLE:
+        return ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)
+    dist, edge = sample_kernels.grid_distance(values, np.ascontiguousarray(coords))
+    if edge.any():
+        dist[edge] = ndimage.map_coordinates(values, coords[edge].T, order=1, mode=mode, cval=cval)
+    return dist
+
+
 class GridQuery:
-    """The object's ``ObjectSDF`` with its grid part evaluated by scipy.ndimage.
+    """The object's ``ObjectSDF`` with its grid part evaluated by scipy.ndimage's arithmetic.
 
     The sampler asks for tens of millions of distances per run. ``ObjectSDF.query`` serves
     about 0.7 M points/s here with numpy gathers; ``scipy.ndimage.map_coordinates`` evaluates
     the same trilinear interpolation of the same node values and central-difference gradients
-    at about 10 M points/s. Points that ``ObjectSDF`` answers exactly -- within its exact band
+    at about 10 M points/s, and :func:`_trilinear` bitwise the same again several times faster
+    (a compiled loop for the points inside the grid's cells). Points that ``ObjectSDF`` answers exactly -- within its exact band
     of the surface (thin walls) -- are still passed to ``ObjectSDF.query``, so inside the grid
     the answers are the same (the tests compare them). Off the grid, ``distance`` returns a
     constant beyond any contact distance and ``query`` measures to the surface point nearest
@@ -674,8 +694,8 @@ class GridQuery:
         blind to walls thinner than a cell, for the annealing's quick legality test (the final
         checks are exact).
         """
-        u = ((points - self.origin) / self.spacing).T
-        dist = ndimage.map_coordinates(self.values, u, order=1, mode="constant", cval=far)
+        u = (points - self.origin) / self.spacing
+        dist = _trilinear(self.values, u, "constant", far)
         exact = np.abs(dist) < self.band
         if exact_band and exact.any():
             dist[exact] = self.sdf.query(points[exact])[0]
@@ -690,10 +710,8 @@ class GridQuery:
         u = (points - self.origin) / self.spacing
         clamped = np.clip(u, 0.0, self.upper_index)
         off = np.any(clamped != u, axis=1)
-        coords = clamped.T
-        dist = ndimage.map_coordinates(self.values, coords, order=1, mode="nearest")
-        grad = np.stack([ndimage.map_coordinates(g, coords, order=1, mode="nearest")
-                         for g in self.gradients], axis=1)
+        dist = _trilinear(self.values, clamped, "nearest")
+        grad = np.stack([_trilinear(g, clamped, "nearest") for g in self.gradients], axis=1)
         norm = np.linalg.norm(grad, axis=1)
         grad /= np.maximum(norm, 1e-12)[:, None]
         if off.any():

@@ -120,6 +120,24 @@ def test_grid_query_equals_object_sdf(prepared):
     assert np.all(approx >= exact - 1e-9) and np.all(approx <= exact + 0.02)
 
 
+@pytest.mark.parametrize("mode", ["constant", "nearest"])
+def test_compiled_trilinear_is_bitwise_scipy(prepared, mode):
+    """The sampler's compiled grid interpolation gives scipy's map_coordinates bits, inside the
+    grid, on its nodes and faces, and beyond them (where scipy's mode decides)."""
+    from scipy import ndimage
+
+    from pipeline.sample import _trilinear
+
+    values = np.ascontiguousarray(prepared.sdf.values, dtype=float)
+    rng = np.random.default_rng(1)
+    shape = np.array(values.shape)
+    coords = rng.uniform(-1.5, shape + 0.5, size=(200_000, 3))
+    coords[:2000] = np.round(coords[:2000])  # on nodes, faces and corners
+    coords[2000:2100] = shape - 1.0
+    expected = ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=0.25)
+    assert np.array_equal(_trilinear(values, coords, mode, 0.25), expected)
+
+
 def test_contact_energy_is_graspit_definition(prepared):
     """Recomputed from MuJoCo site frames and ObjectSDF: mean(|d| mm + 50 (1 - cos))."""
     hand = load_hand("allegro")
