@@ -1,9 +1,10 @@
 """The `optimize` stage: every grasp of D refined against one contact map with mink.
 
 For each grasp the objective L = L_grasp + L_thumb + L_int (see :mod:`pipeline.tasks`) is
-minimized by Levenberg-Marquardt steps, each one ``mink.solve_ik`` call: the tasks give
-their weighted residuals and analytic Jacobians, mink stacks them into one QP and daqp
-solves it with, as inequalities, the joint limits (``ConfigurationLimit``), hard
+minimized by Levenberg-Marquardt steps, each one ``mink.solve_ik`` QP (assembled by
+:meth:`GraspOptimizer.step` as mink assembles it, then handed to daqp directly): the tasks
+give their weighted residuals and analytic Jacobians, stacked into one QP that daqp
+solves with, as inequalities, the joint limits (``ConfigurationLimit``), hard
 hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on the step
 (``tasks.StepLimit``), and the joint couplings (``EqualityConstraintTask``) as equalities.
 
@@ -30,6 +31,7 @@ Grasps run in spawned worker processes (``workers``), each holding one optimizer
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import logging
 import multiprocessing
@@ -39,6 +41,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import daqp
 import mink
 import mujoco
 import numpy as np
@@ -142,6 +145,50 @@ class GraspOptimizer:
         depth = max(hand_depth, -part_dist.min(initial=0.0), 0.0)
         return 1e3 * depth
 
+    def step(self, damping: float) -> np.ndarray | None:
+        """The LM step (nv,) at the current q: ``mink.solve_ik``'s QP and answer, or None
+        where the solver finds none.
+
+        With daqp the QP is assembled here as ``mink.build_ik`` assembles it (the tasks'
+        stacked weighted Jacobians W and residuals e: H = W^T W + damping I, c = -e^T W; the
+        limits' inequality rows and the constraints' equality rows in mink's order) and
+        handed to daqp as qpsolvers hands it over: the same problem and the same step
+        (tests/test_optimize.py), without the generic layers' per-call cost.
+        """
+        configuration = self.configuration
+        if self.params.solver != "daqp":
+            try:
+                return mink.solve_ik(configuration, self.tasks, 1.0, self.params.solver, damping=damping,
+                                     limits=self.limits, constraints=self.constraints)
+            except mink.NoSolutionFound:
+                return None
+        nv = configuration.model.nv
+        residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
+        W = np.vstack([r[0] for r in residuals])
+        H = W.T @ W
+        c = -(np.concatenate([r[1] for r in residuals]) @ W)
+        H.flat[:: nv + 1] += damping + sum(r[2] for r in residuals)
+        rows, bounds = [], []
+        for limit in self.limits:
+            inequality = limit.compute_qp_inequalities(configuration, 1.0)
+            if not inequality.inactive:
+                rows.append(inequality.G)
+                bounds.append(inequality.h)
+        n_inequalities = sum(len(h) for h in bounds)
+        for task in self.constraints:
+            rows.append(task.compute_jacobian(configuration))
+            bounds.append(-task.gain * task.compute_error(configuration))
+        if rows:
+            A = np.vstack(rows)
+            upper = np.hstack(bounds)
+        else:
+            A, upper = np.zeros((0, nv)), np.zeros(0)
+        lower = np.full(len(upper), -1e30)
+        sense = np.zeros(len(upper), dtype=ctypes.c_int)
+        sense[n_inequalities:] = 5  # equality rows
+        x, _, exitflag, _ = daqp.solve(H, c, A, upper, lower, sense)
+        return np.asarray(x) if exitflag > 0 else None
+
     def scores(self) -> tuple[float, float, float]:
         """(:meth:`objective`, :meth:`true_objective`, :meth:`penetration_mm`) at the current
         q from one state lookup per task (the same sums, in the same order)."""
@@ -185,11 +232,7 @@ class GraspOptimizer:
         while not converged and iterations < params.max_iterations:
             iterations += 1
             q_now = configuration.q.copy()
-            try:
-                velocity = mink.solve_ik(configuration, self.tasks, 1.0, params.solver, damping=damping,
-                                         limits=self.limits, constraints=self.constraints)
-            except mink.NoSolutionFound:
-                velocity = None
+            velocity = self.step(damping)
             if velocity is not None:
                 configuration.update(configuration.integrate(velocity, 1.0))
                 trial, true_trial, depth = self.scores()

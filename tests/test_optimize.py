@@ -140,6 +140,34 @@ def test_objective_never_increases(mug):
         assert optimizer.optimize(qpos).residual <= before
 
 
+@pytest.mark.parametrize("hand_name", ["allegro", "barrett"])
+def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
+    """GraspOptimizer.step assembles mink's QP itself and calls daqp: at D-like starts,
+    with the damping large and small and Barrett's couplings as equality rows, its step
+    equals mink.solve_ik's with the same tasks, limits and constraints."""
+    import mink
+
+    hand = load_hand(hand_name)
+    params = OptimizeParams()
+    contact_map = region_contact_map(mug, np.array([0.03, -0.05, -0.01]), np.array([0.09, 0.05, 0.1]))
+    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params),
+                               ContactPoints.select(contact_map, params, 0), mug.sdf, params)
+    assert bool(optimizer.constraints) == (hand_name == "barrett")
+    compared = 0
+    for qpos in grasp_qpos(hand, grasps_around(mug, hand, 3, seed=5)):
+        optimizer.configuration.update(optimizer.clip_to_limits(qpos))
+        optimizer._freeze()
+        for damping in (25.0, 1e-3):
+            ours = optimizer.step(damping)
+            theirs = mink.solve_ik(optimizer.configuration, optimizer.tasks, 1.0, "daqp", damping=damping,
+                                   limits=optimizer.limits, constraints=optimizer.constraints)
+            assert ours is not None
+            np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
+            assert np.abs(ours).max() > 0  # a real step, not the trivial one
+            compared += 1
+    assert compared == 6
+
+
 def test_workers_do_not_change_results(mug, tmp_path):
     hand = load_hand("allegro")
     contact_map = region_contact_map(mug, np.array([0.03, -0.05, -0.01]), np.array([0.09, 0.05, 0.1]))
