@@ -867,3 +867,44 @@ def penetration_rows(rows_hand, dist_hand, rows_object, dist_object, margin, bou
         h[count] = limit
         count += 1
     return G[:count].copy(), h[:count].copy()
+
+
+@_compile
+def penetration_terms(samples_idx, samples, dist, grad, sample_body, margin):
+    """The per-sample part of ``tasks.PenetrationTask._evaluate``: the samples within
+    ``margin`` of the object (the limit's rows) and, among them, those inside it.
+
+    Returns:
+        near_points (M, 3), near_dist (M,), near_grad (M, 3), near_bodies (M,),
+        inside_of_near (K,) rows of the near samples inside (SDF < 0), depth (the deepest
+        penetration, >= 0), metres.
+    """
+    n = len(dist)
+    m = 0
+    k = 0
+    depth = 0.0
+    for r in range(n):
+        if dist[r] < margin:
+            m += 1
+            if dist[r] < 0.0:
+                k += 1
+        depth = max(depth, -dist[r])
+    near_points = np.empty((m, 3))
+    near_dist = np.empty(m)
+    near_grad = np.empty((m, 3))
+    near_bodies = np.empty(m, dtype=np.int64)
+    inside_of_near = np.empty(k, dtype=np.int64)
+    m = 0
+    k = 0
+    for r in range(n):
+        if dist[r] < margin:
+            for c in range(3):
+                near_points[m, c] = samples[r, c]
+                near_grad[m, c] = grad[r, c]
+            near_dist[m] = dist[r]
+            near_bodies[m] = sample_body[samples_idx[r]]
+            if dist[r] < 0.0:
+                inside_of_near[k] = m
+                k += 1
+            m += 1
+    return near_points, near_dist, near_grad, near_bodies, inside_of_near, depth

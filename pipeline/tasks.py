@@ -952,6 +952,7 @@ class PenetrationTask(_ResidualTask):
         self.exact_sdf = True
         self._queries_key: bytes | None = None
         self._queries: dict[str, Any] | None = None
+        self._sample_body: np.ndarray | None = None
         kinematics.shared.setdefault(self.SHARED_KEY, self)
 
     def object_queries(self, configuration: mink.Configuration) -> dict[str, Any]:
@@ -1023,6 +1024,15 @@ class PenetrationTask(_ResidualTask):
         queries = self.object_queries(configuration)
         samples_idx, samples = queries["samples_idx"], queries["samples"]
         dist, grad = queries["dist"], queries["grad"]
+        if kernels.AVAILABLE:
+            if self._sample_body is None:
+                self._sample_body = hand.geom_body[hand.sample_geom].astype(np.int64)
+            near_points, near_dist, near_grad, near_bodies, inside_of_near, depth = kernels.penetration_terms(
+                samples_idx, samples, dist, grad, self._sample_body, self.margin)
+            return {"error": self.sqrt_w * near_dist[inside_of_near], "points": near_points[inside_of_near],
+                    "grad": near_grad[inside_of_near], "bodies": near_bodies[inside_of_near],
+                    "near_points": near_points, "near_dist": near_dist, "near_grad": near_grad,
+                    "near_bodies": near_bodies, "inside_of_near": inside_of_near, "depth": depth}
         near = dist < self.margin
         inside = dist < 0.0
         return {"error": self.sqrt_w * dist[inside], "points": samples[inside], "grad": grad[inside],

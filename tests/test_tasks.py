@@ -418,18 +418,24 @@ def test_compiled_self_collision_pairs_equal_the_numpy_ones(hand_name, monkeypat
 def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypatch):
     """The penetration task's object query in one compiled pass keeps the same samples,
     in the same order, with the numpy path's distances, gradients and thumb answer to
-    rounding, whether the hand presses into the grid sphere, touches it or hovers."""
+    rounding, whether the hand presses into the grid sphere, touches it or hovers; so do
+    the task's near and inside samples."""
     hand = load_hand("allegro")
     params = OptimizeParams()
-    found = 0
+    found = inside = 0
     for seed in range(4):
         _, geometry, kinematics, configuration, _, sdf = setup(hand, params, gap, 20 + seed, grid_sphere)
         answers = []
         for compiled in (True, False):
             with monkeypatch.context() as patch:
                 patch.setattr(kernels, "AVAILABLE", compiled)
-                answers.append(PenetrationTask(geometry, kinematics, sdf, params).object_queries(configuration))
-        got, want = answers
+                task = PenetrationTask(geometry, kinematics, sdf, params)
+                answers.append((task.object_queries(configuration), task.state(configuration)))
+        (got, got_state), (want, want_state) = answers
+        for name in ("error", "near_points", "near_dist", "near_grad", "near_bodies", "inside_of_near", "bodies"):
+            np.testing.assert_allclose(got_state[name], want_state[name], rtol=0, atol=1e-12)
+        assert got_state["depth"] == pytest.approx(want_state["depth"], abs=1e-12)
+        inside += len(want_state["inside_of_near"])
         np.testing.assert_array_equal(got["samples_idx"], want["samples_idx"])
         for name in ("samples", "dist", "grad"):
             np.testing.assert_allclose(got[name], want[name], rtol=0, atol=1e-12)
@@ -439,6 +445,7 @@ def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypa
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
         found += len(want["samples_idx"])
     assert found > 0
+    assert inside > 0 or gap > 0  # pressed in, some samples are inside
 
 
 def test_rows_the_step_box_implies_are_left_out_without_changing_the_step(hand):
