@@ -1725,6 +1725,8 @@ def _run_chunk_with(sampler: GraspSampler, task: tuple[int, np.random.SeedSequen
     return result
 
 
+_LEAD_TAKES_CHUNKS = True  # False (tests): the workers run every chunk of a shared round
+
 _WORKER_SAMPLER: GraspSampler | None = None
 _WORKER_READY_AT = 0.0  # time.time() when this worker's sampler was built
 
@@ -1738,6 +1740,11 @@ def _init_worker(payload: bytes) -> None:
     obj, hand, params = pickle.loads(payload)
     _WORKER_SAMPLER = GraspSampler(obj, hand, params)
     _WORKER_READY_AT = time.time()
+
+
+def _worker_ready() -> float:
+    """When this worker finished its start-up (a no-op task: it runs after the initializer)."""
+    return _WORKER_READY_AT
 
 
 def _worker_chunk(task: tuple[int, np.random.SeedSequence, int | None]) -> tuple[_Round, float]:
@@ -1764,8 +1771,9 @@ class _ChunkRunner:
     def __init__(self, sampler: GraspSampler, workers: int):
         self.sampler, self.workers = sampler, max(1, int(workers))
         self.pool = None
+        self.ready: list = []  # futures of the workers' start-up pings
         self.started_at = 0.0
-        self.ready_at: list[float] = []
+        self.worker_chunks = 0  # chunks the workers ran
         self.evaluations = 0
 
     def __enter__(self) -> "_ChunkRunner":
@@ -1785,11 +1793,15 @@ class _ChunkRunner:
         self.started_at = time.time()
         self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_init_worker, initargs=(payload,))
+        # A worker takes its first chunk only once it has started (see _run_shared): a chunk
+        # handed to a starting worker would wait while this process runs out of chunks.
+        self.ready = [self.pool.submit(_worker_ready) for _ in range(self.workers - 1)]
 
     @property
     def startup_s(self) -> float:
-        """Seconds from starting the pool until its last worker was ready (0: no pool used)."""
-        return max(self.ready_at) - self.started_at if self.ready_at else 0.0
+        """Seconds from starting the pool until its last started worker was ready (0: none was)."""
+        ready_at = [f.result() for f in self.ready if f.done() and f.exception() is None]
+        return max(ready_at) - self.started_at if ready_at else 0.0
 
     def run(self, tasks: list[tuple[int, np.random.SeedSequence, int | None]]) -> _Round:
         """Runs every chunk of a round; returns their merged result (chunk order)."""
@@ -1805,6 +1817,7 @@ class _ChunkRunner:
     def _run_shared(self, tasks, results) -> None:
         """Chunks go, in order, to whoever is free: each worker holds one chunk at a time (a
         feeder thread hands it the next when it returns one), this process takes the others."""
+        import concurrent.futures
         import queue
         import threading
 
@@ -1833,17 +1846,21 @@ class _ChunkRunner:
                     lambda future: finished.put((index, future)))
 
             active = 0
-            for _ in range(self.workers - 1):
-                if (index := claim()) is None:
+            for ready in self.ready:
+                # Wait for the worker's start-up, unless this process has taken every chunk.
+                while not ready.done() and following[0] < len(tasks) and not errors:
+                    concurrent.futures.wait([ready], timeout=0.02)
+                if not ready.done() or (index := claim()) is None:
                     break
+                ready.result()  # a worker that failed to start raises here
                 submit(index)
                 active += 1
             while active:
                 index, future = finished.get()
                 active -= 1
                 try:
-                    results[index], ready = future.result()
-                    self.ready_at.append(ready)
+                    results[index], _ = future.result()
+                    self.worker_chunks += 1
                 except BaseException as error:  # re-raised by the caller's thread
                     errors.append(error)
                     continue
@@ -1854,7 +1871,7 @@ class _ChunkRunner:
         feeder = threading.Thread(target=feed, name="sample-chunk-feeder", daemon=True)
         feeder.start()
         try:
-            while (index := claim()) is not None:
+            while _LEAD_TAKES_CHUNKS and (index := claim()) is not None:
                 results[index] = _run_chunk_with(self.sampler, tasks[index])
         except BaseException as error:
             errors.append(error)  # no further chunks are handed out
@@ -1962,7 +1979,7 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
         summary[key] = sum(r.counts[key] for r in rounds)
     summary.update({
         "energy_evaluations": int(runner.evaluations), "total_s": total_s,
-        "worker_startup_s": runner.startup_s,
+        "worker_startup_s": runner.startup_s, "worker_chunks": runner.worker_chunks,
         "coverage": coverage_fraction(obj.mesh, palm_centres(hand, grasps), params.coverage_radius_m,
                                       params.coverage_samples, seed),
     })

@@ -323,24 +323,32 @@ def test_same_seed_gives_bitwise_the_same_D(prepared, tmp_path):
     assert not np.array_equal(first.extra["seed_point"][:1], other.extra["seed_point"][:1])
 
 
-def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path):
-    """The seeds' chunks and their streams do not depend on the worker count: a spawned worker
-    process running some of the chunks changes nothing in D or in the written file."""
+def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypatch):
+    """The seeds' chunks and their streams do not depend on who runs them: a spawned worker
+    process running every chunk, or sharing them, changes nothing in D or in the written file."""
+    import pipeline.sample as sample_module
+
     hand = load_hand("barrett")
     params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=40, n_steps=15)
     alone = sample_grasps(prepared, hand, tmp_path / "one", params, seed=5, workers=1)
-    shared = sample_grasps(prepared, hand, tmp_path / "two", params, seed=5, workers=2)
+    shared = sample_grasps(prepared, hand, tmp_path / "shared", params, seed=5, workers=2)
+    monkeypatch.setattr(sample_module, "_LEAD_TAKES_CHUNKS", False)
+    in_worker = sample_grasps(prepared, hand, tmp_path / "worker", params, seed=5, workers=2)
     assert len(alone) >= 40
-    for name in ("palm_pos", "palm_quat", "joints", "dofs"):
-        assert np.array_equal(getattr(alone, name), getattr(shared, name)), name
-    for key in alone.scores:
-        assert np.array_equal(alone.scores[key], shared.scores[key]), key
-    assert (tmp_path / "one" / "grasps.npz").read_bytes() == (tmp_path / "two" / "grasps.npz").read_bytes()
-    summary = json.loads((tmp_path / "two" / "sample.json").read_text())
-    assert summary["workers"] == 2 and summary["worker_startup_s"] > 0.0  # a worker did run chunks
     once = json.loads((tmp_path / "one" / "sample.json").read_text())
-    for key in ("seeds", "candidates", "energy_evaluations", "rejected_penetration", "rejected_few_contacts"):
-        assert summary[key] == once[key], key
+    for other, folder in ((shared, "shared"), (in_worker, "worker")):
+        for name in ("palm_pos", "palm_quat", "joints", "dofs"):
+            assert np.array_equal(getattr(alone, name), getattr(other, name)), (folder, name)
+        for key in alone.scores:
+            assert np.array_equal(alone.scores[key], other.scores[key]), (folder, key)
+        assert (tmp_path / "one" / "grasps.npz").read_bytes() == (tmp_path / folder / "grasps.npz").read_bytes()
+        summary = json.loads((tmp_path / folder / "sample.json").read_text())
+        assert summary["workers"] == 2
+        for key in ("seeds", "candidates", "energy_evaluations", "rejected_penetration", "rejected_few_contacts"):
+            assert summary[key] == once[key], (folder, key)
+    summary = json.loads((tmp_path / "worker" / "sample.json").read_text())
+    assert summary["worker_chunks"] == summary["rounds"] * params.seed_chunks  # the worker ran them all
+    assert summary["worker_startup_s"] > 0.0 and once["worker_chunks"] == 0
 
 
 def test_seed_chunks_split_every_round_into_fixed_streams():
