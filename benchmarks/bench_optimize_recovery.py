@@ -12,9 +12,9 @@ Start sizes (``PERTURBATIONS``): the issue's (palm up to 2 cm and 20 deg, joint 
 demonstration?), half and a quarter of it (the basin of convergence), joint noise alone (does
 the map pin the palm down?) and the demonstration itself (is the demonstration the
 objective's optimum?). Every trial runs once per variant of ``VARIANTS`` (objective and
-optimizer) on the same starts; "drive-out" is ``pipeline.recovery.PenetratingStartOptimizer``
-(a start deeper than 2 mm is first driven out of the object, then the stage's optimizer
-runs). The table also counts the starts deeper than the stage's 2 mm bound and the results
+optimizer) on the same starts; "drive-out" is the stage's default
+(``OptimizeParams.drive_out_penetrating_start``: a start deeper than 2 mm is first driven out
+of the object, then optimized as before); the other variants switch that phase off. The table also counts the starts deeper than the stage's 2 mm bound and the results
 still deeper than it. Each failure is classed as stuck (never left the start), a local minimum (L
 above ten times L at the demonstration) or another optimum (L as low as the
 demonstration's, elsewhere). Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
@@ -45,13 +45,15 @@ WORKERS = 2
 # The demo map's own contact definition: attractive = within 5 mm of the hand, so
 # attraction is satisfied within 5 mm and repulsion keeps parts 5 mm off.
 BAND = {"attract_tolerance_m": 0.005, "repulse_distance_m": 0.005}
+NO_DRIVE_OUT = {"drive_out_penetrating_start": False}
 VARIANTS = {
-    "paper (tolerance 0)": ({}, False),
-    "contact band 5 mm (d_r 5 mm)": (BAND, False),
-    "contact band 5 mm, drive-out": (BAND, True),
+    "paper (tolerance 0)": NO_DRIVE_OUT,
+    "contact band 5 mm (d_r 5 mm)": BAND | NO_DRIVE_OUT,
+    "contact band 5 mm, drive-out": BAND,
 }
-"""Variants run on the same trials: (OptimizeParams overrides, drive a penetrating start
-out first with ``PenetratingStartOptimizer``)."""
+"""Variants run on the same trials: OptimizeParams overrides (the stage default drives a
+penetrating start out of the object first; the first two variants are the optimizer
+without that phase, as it was before)."""
 ISSUE = Perturbation()
 HOPS = 16
 PERTURBATIONS = {
@@ -76,11 +78,11 @@ def trial(task: tuple) -> TrialResult:
     from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
     from pipeline.params import OptimizeParams
-    from pipeline.recovery import PenetratingStartOptimizer, demo_contact_map, run_trial
+    from pipeline.recovery import demo_contact_map, run_trial
     from pipeline.tasks import ContactPoints, HandGeometry
 
     hand_name, prepare_dir, demo, start, variant, hops = task
-    overrides, drive_out = VARIANTS[variant]
+    overrides = VARIANTS[variant]
     if (hand_name, variant) not in _CACHE:
         hand = load_hand(hand_name)
         params = dataclasses.replace(OptimizeParams(), **overrides)
@@ -88,8 +90,7 @@ def trial(task: tuple) -> TrialResult:
                                       HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[hand_name, variant]
     contact_map = demo_contact_map(obj, hand, demo)
-    optimizer_type = PenetratingStartOptimizer if drive_out else GraspOptimizer
-    optimizer = optimizer_type(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
+    optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
     return run_trial(optimizer, hand, demo, start, hops=hops, rng=np.random.default_rng(1))
 
 

@@ -19,6 +19,13 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
 - A grasp stops when an accepted step lowers L by less than ``relative_tolerance`` of L
   or below ``absolute_tolerance``,
   after ``max_rejections`` refused steps in a row, or after ``max_iterations`` QP solves.
+- A start deeper than ``max_penetration_m`` (``drive_out_penetrating_start``) first runs a
+  drive-out phase: the same loop on L plus the object surface inside hand parts, without
+  the hard rows and the no-deeper rule. From such a start the QP stays feasible, but the
+  points deeper than the bound have no row and every step that leaves the deepest point
+  deeper than before is refused, so the loop used to refuse six steps in a row or take one
+  tiny step and stop on the relative tolerance, in penetration. ``iterations`` counts the
+  QP solves of both phases.
 
 Couplings (Barrett) are hard equality rows of the QP rather than a reduced DOF space:
 the tasks keep one Jacobian layout (MuJoCo's nv columns) for every hand, the coupled
@@ -60,6 +67,7 @@ from pipeline.tasks import (
     PenetrationTask,
     SelfCollisionTask,
     StepLimit,
+    SurfaceInsideTask,
     ThumbContactTask,
 )
 
@@ -125,6 +133,14 @@ class GraspOptimizer:
         limited = model.jnt_limited.astype(bool) & np.isin(model.jnt_type, (2, 3))
         self._limited_adr = model.jnt_qposadr[limited]
         self._limited_range = model.jnt_range[limited]
+        self._drive_out: GraspOptimizer | None = None
+        if params.drive_out_penetrating_start:
+            # max_penetration_m = inf switches the no-deeper rule off, the flag the rows.
+            free = dataclasses.replace(params, penetration_limit=False, max_penetration_m=np.inf,
+                                       drive_out_penetrating_start=False)
+            self._drive_out = GraspOptimizer(hand, contact, object_sdf, free)
+            self._drive_out.tasks.append(
+                SurfaceInsideTask(hand, self._drive_out.kinematics, contact, free))
 
     def objective(self) -> float:
         """L at the configuration's current q (with the activations in force)."""
@@ -211,7 +227,19 @@ class GraspOptimizer:
         return qpos
 
     def optimize(self, qpos: np.ndarray) -> GraspResult:
-        """Levenberg-Marquardt from ``qpos`` (nq,); see the module docstring."""
+        """Levenberg-Marquardt from ``qpos`` (nq,), after the drive-out phase if ``qpos``
+        penetrates deeper than the bound; see the module docstring."""
+        if self._drive_out is not None:
+            self.configuration.update(self.clip_to_limits(qpos))
+            self._set_exact_sdf(True)
+            if self.penetration_mm() > 1e3 * self.params.max_penetration_m:
+                out = self._drive_out.optimize(qpos)
+                result = self._levenberg_marquardt(out.qpos)
+                return dataclasses.replace(result, iterations=out.iterations + result.iterations,
+                                           l_grasp_initial=out.l_grasp_initial)
+        return self._levenberg_marquardt(qpos)
+
+    def _levenberg_marquardt(self, qpos: np.ndarray) -> GraspResult:
         params = self.params
         configuration = self.configuration
         configuration.update(self.clip_to_limits(qpos))

@@ -11,12 +11,10 @@ per hand are deeper than the 2 mm bound, mostly the thin wall cutting through a 
 the palm). The stage's optimizer cannot leave such a start: its QP stays feasible, but the
 points deeper than the bound have no limit row and the acceptance rule refuses any step
 that leaves the deepest point deeper than before, so it either refuses six steps in a row
-or takes one tiny step and stops on the relative tolerance.
-:class:`PenetratingStartOptimizer` is the prototype of the remedy (the patch for
-``pipeline/optimize.py`` is in the issue's report): a start deeper than the bound is first
-driven out with the penalties alone, as the paper's optimizer does (no hard rows, no
-no-deeper rule, the object surface inside hand parts penalized like the hand inside the
-object), then the stage's own optimization runs from there.
+or takes one tiny step and stops on the relative tolerance. ``GraspOptimizer`` therefore
+drives such a start out of the object first (``OptimizeParams.drive_out_penetrating_start``:
+the penalties alone, as the paper's optimizer has them, plus ``tasks.SurfaceInsideTask`` for
+the object surface inside hand parts), then optimizes from there.
 """
 
 from __future__ import annotations
@@ -31,9 +29,7 @@ import numpy as np
 
 from pipeline.contact import build_contact_map
 from pipeline.grasps import pose_distance, write_grasp_json
-from pipeline.optimize import GraspOptimizer, GraspResult
-from pipeline.params import ContactParams, OptimizeParams
-from pipeline.tasks import ContactPoints, ContactTask, HandGeometry
+from pipeline.params import ContactParams
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,79 +187,3 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
                        demo_residual=float(demo_residual), iterations=int(result.iterations),
                        start_moved=bool(moved[0] > 1.0 or moved[1] > 1.0 or moved[2] > 0.01),
                        start_depth_mm=float(start_depth_mm), penetration_mm=float(result.penetration_mm))
-
-
-class SurfaceInsideTask(ContactTask):
-    """The object surface inside the hand: ``sqrt(lambda_i) * SDF_k(p)`` for every
-    contact-map point p (either label) inside its nearest part k (SDF_k(p) < 0).
-
-    The counterpart of ``PenetrationTask`` (hand samples inside the object): the hand's
-    samples are about 1.4 cm apart, so a thin wall can cut through a finger or the palm
-    between them with the hand samples barely inside, while the wall's surface points lie
-    up to ~15 mm deep in the part. Jacobian: ``-sqrt(lambda_i) g . J_p``, the contact
-    term's rows (the part moves, p stays).
-    """
-
-    def __init__(self, hand: HandGeometry, kinematics: Any, contact: ContactPoints, params: OptimizeParams):
-        super().__init__(hand, kinematics, contact, params)
-        self.sqrt_w_i = float(np.sqrt(params.lambda_i))
-
-    def _evaluate(self, configuration):
-        geometry = self._geometry(configuration)
-        dist = geometry["dist"]
-        inside = np.flatnonzero(dist < 0.0)
-        return {"error": self.sqrt_w_i * dist[inside], "constant": 0.0, "index": geometry["index"],
-                "dist": dist, "column": geometry["column"], "grad": geometry["grad"], "selected": inside,
-                "n_attractive": 0, "sign": np.full(inside.size, -self.sqrt_w_i)}
-
-    def freeze(self, configuration):
-        del configuration  # no activation gates: the term is smooth where it is on
-
-    def unfreeze(self):
-        pass
-
-
-class PenetratingStartOptimizer:
-    """The stage's ``GraspOptimizer``, after a drive-out phase for a start that penetrates.
-
-    A start deeper than ``max_penetration_m`` is first optimized on the paper's objective
-    plus :class:`SurfaceInsideTask`, with the penalties as the only guard against
-    penetration (no ``PenetrationLimit`` rows and no "no deeper than before" rule, which
-    freeze such a start); the stage's optimizer then runs from where that phase ended,
-    with its hard rows and its acceptance rule. A start within the bound (every grasp the
-    sample stage emits) goes straight to the stage's optimizer: same result, bitwise.
-    Each phase has its own ``max_iterations`` (40, the authors' limit): a penetrating
-    start may use up to twice that many QP solves, and ``iterations`` counts both.
-
-    Args: as ``GraspOptimizer``.
-    """
-
-    def __init__(self, hand: HandGeometry, contact: ContactPoints, object_sdf: Any, params: OptimizeParams):
-        self.params = params
-        self.stage = GraspOptimizer(hand, contact, object_sdf, params)
-        # max_penetration_m = inf switches the acceptance rule off (optimize refuses steps
-        # deeper than max(bound, depth before)); the hard rows are off with the flag.
-        free = dataclasses.replace(params, penetration_limit=False, max_penetration_m=np.inf)
-        self.drive_out = GraspOptimizer(hand, contact, object_sdf, free)
-        self.drive_out.tasks.append(SurfaceInsideTask(hand, self.drive_out.kinematics, contact, free))
-
-    def optimize(self, qpos: np.ndarray) -> GraspResult:
-        """Optimizes from ``qpos`` (nq,); see the class docstring."""
-        self.stage.configuration.update(self.stage.clip_to_limits(qpos))
-        if self.stage.penetration_mm() <= 1e3 * self.params.max_penetration_m:
-            return self.stage.optimize(qpos)
-        out = self.drive_out.optimize(qpos)
-        result = self.stage.optimize(out.qpos)
-        return dataclasses.replace(result, iterations=out.iterations + result.iterations,
-                                   l_grasp_initial=out.l_grasp_initial)
-
-    def evaluate(self, qpos: np.ndarray) -> tuple[float, float]:
-        """(L, L_grasp) of the stage's objective at ``qpos`` (nq,)."""
-        return self.stage.evaluate(qpos)
-
-    def penetration_mm(self) -> float:
-        """Deepest penetration at the stage optimizer's current configuration, millimetres."""
-        return self.stage.penetration_mm()
-
-    def clip_to_limits(self, qpos: np.ndarray) -> np.ndarray:
-        return self.stage.clip_to_limits(qpos)

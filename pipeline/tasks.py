@@ -858,6 +858,37 @@ class ContactTask(_ResidualTask):
         return self.value(configuration)
 
 
+class SurfaceInsideTask(ContactTask):
+    """The object surface inside the hand: ``sqrt(lambda_i) * SDF_k(p)`` for every
+    contact-map point p (either label) inside its nearest part k (SDF_k(p) < 0).
+
+    The counterpart of :class:`PenetrationTask` (hand samples inside the object): the
+    hand's samples are about 1.4 cm apart, so a thin wall can cut through a finger or the
+    palm between them with the hand samples barely inside, while the wall's surface points
+    lie up to ~15 mm deep in the part. Only the optimizer's drive-out phase uses it.
+    Jacobian: ``-sqrt(lambda_i) g . J_p``, the contact term's rows (the part moves, p stays).
+    """
+
+    def __init__(self, hand: HandGeometry, kinematics: Kinematics, contact: ContactPoints,
+                 params: OptimizeParams):
+        super().__init__(hand, kinematics, contact, params)
+        self.sqrt_w_i = float(np.sqrt(params.lambda_i))
+
+    def _evaluate(self, configuration):
+        geometry = self._geometry(configuration)
+        dist = geometry["dist"]
+        inside = np.flatnonzero(dist < 0.0)
+        return {"error": self.sqrt_w_i * dist[inside], "constant": 0.0, "index": geometry["index"],
+                "dist": dist, "column": geometry["column"], "grad": geometry["grad"], "selected": inside,
+                "n_attractive": 0, "sign": np.full(inside.size, -self.sqrt_w_i)}
+
+    def freeze(self, configuration):
+        del configuration  # no activation gates: the term is smooth where it is on
+
+    def unfreeze(self):
+        pass
+
+
 # --------------------------------------------------------------------------------------
 # Thumb term
 

@@ -17,20 +17,20 @@ from pipeline.objects import PreparedObject, prepare_object
 from pipeline.optimize import GraspOptimizer, grasp_qpos
 from pipeline.params import OptimizeParams, PrepareParams, SampleParams
 from pipeline.recovery import (
-    PenetratingStartOptimizer,
     Perturbation,
-    SurfaceInsideTask,
     demo_contact_map,
     perturb,
     pose_error,
     thumb_touching_demos,
 )
 from pipeline.sample import sample_grasps
-from pipeline.tasks import ContactPoints, HandGeometry, Kinematics
+from pipeline.tasks import ContactPoints, HandGeometry, Kinematics, SurfaceInsideTask
 
 ROOT = Path(__file__).resolve().parent.parent
 BAND = OptimizeParams(attract_tolerance_m=0.005, repulse_distance_m=0.005)
 """The demo map's own contact definition (5 mm), as the recovery benchmark uses it."""
+NO_DRIVE_OUT = dataclasses.replace(BAND, drive_out_penetrating_start=False)
+"""The same objective without the drive-out phase (the optimizer before it)."""
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +119,8 @@ def test_penetrating_start_is_driven_out_of_the_object(mug, barrett_demos):
     assert len(starts) == 8
     driven, stage_only = [], []
     for geometry, contact, start, depth in starts:
-        result = PenetratingStartOptimizer(geometry, contact, mug.sdf, BAND).optimize(start)
-        driven.append(result.penetration_mm)
-        stage_only.append(GraspOptimizer(geometry, contact, mug.sdf, BAND).optimize(start).penetration_mm)
+        driven.append(GraspOptimizer(geometry, contact, mug.sdf, BAND).optimize(start).penetration_mm)
+        stage_only.append(GraspOptimizer(geometry, contact, mug.sdf, NO_DRIVE_OUT).optimize(start).penetration_mm)
     assert sum(d <= 2.0 for d in driven) >= 4, driven
     assert sum(d <= 2.0 for d in driven) > sum(d <= 2.0 for d in stage_only), (driven, stage_only)
 
@@ -136,12 +135,12 @@ def test_start_within_the_bound_is_optimized_as_the_stage_does(mug, barrett_demo
     for demo in demos:
         contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
         start = perturb(hand, demo, rng, Perturbation(0.002, 2.0, 0.01))
-        stage = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+        stage = GraspOptimizer(geometry, contact, mug.sdf, NO_DRIVE_OUT)
         stage.configuration.update(stage.clip_to_limits(start))
         if stage.penetration_mm() > 2.0:
             continue
         expected = stage.optimize(start)
-        got = PenetratingStartOptimizer(geometry, contact, mug.sdf, BAND).optimize(start)
+        got = GraspOptimizer(geometry, contact, mug.sdf, BAND).optimize(start)
         assert np.array_equal(got.qpos, expected.qpos)
         assert got.residual == expected.residual and got.iterations == expected.iterations
         compared += 1

@@ -69,6 +69,14 @@ class OptimizeParams:
     max_penetration_m: float = 0.002
     """A step that leaves the hand deeper in the object than this, and deeper than before
     the step, is refused like one that raises L (the stage's 2 mm acceptance bound)."""
+    drive_out_penetrating_start: bool = True
+    """A start deeper than ``max_penetration_m`` is first driven out of the object: a
+    phase of up to ``max_iterations`` QP solves on L plus the object surface inside hand
+    parts (``tasks.SurfaceInsideTask``, weight lambda_i), with the penalties as the only
+    guard (no PenetrationLimit rows, no "no deeper than before" rule, which together
+    freeze such a start), then the normal optimization from there. Starts within the bound
+    (every grasp of the sample stage) are unaffected. This project's choice, measured in
+    benchmarks/bench_optimize_recovery.py."""
     step_translation_m: float = 0.005
     """Trust region: largest palm translation per step, metres (keeps every point's
     motion per step within penetration_margin_m, where the limit rows are valid)."""
