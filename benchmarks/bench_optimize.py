@@ -137,7 +137,8 @@ def main() -> None:
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline import kernels
-    from pipeline.optimize import GraspOptimizer, _portable_sdf, grasp_qpos, optimize_grasps, optimize_qpos
+    from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
+    from pipeline.sdf import portable_sdf
     from pipeline.contact import build_contact_map
     from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
     from pipeline.sample import sample_grasps
@@ -215,7 +216,7 @@ def main() -> None:
         # Fresh processes as the batch spawns them: numba kernels compiled (empty cache) or
         # loaded from the cache that the runs above filled.
         payload = tmp / "problem.pkl"
-        payload.write_bytes(pickle.dumps((geometry, contact, _portable_sdf(obj.sdf), params, all_qpos[:2])))
+        payload.write_bytes(pickle.dumps((geometry, contact, portable_sdf(obj.sdf), params, all_qpos[:2])))
         cold = process_start(payload, tmp / "empty_numba_cache")
         cached = process_start(payload, None)
         start = time.perf_counter()
@@ -261,7 +262,7 @@ def main() -> None:
             damping_rows.append([damping, len(all_qpos) / swept_cpu, float(np.median(values)), float(values.mean()),
                                  float(np.median([r.iterations for r in swept_runs])),
                                  float(max(r.penetration_mm for r in swept_runs))])
-        rows.append([f"scipy least_squares trf (FD Jacobian), 1 process", len(qpos), seconds,
+        rows.append(["scipy least_squares trf (FD Jacobian), 1 process", len(qpos), seconds,
                      len(qpos) / seconds, "", "", "", "", "", "", evaluations / len(qpos), "", ""])
         rows.append([f"mink + daqp, same {len(qpos)} grasps, 1 process", len(qpos), ours_seconds,
                      len(qpos) / ours_seconds, "", "", "", "", "", "", "", "", ""])

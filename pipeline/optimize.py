@@ -58,6 +58,7 @@ from pipeline.grasps import GraspSet
 from pipeline.io import write_json
 from pipeline.params.optimize import OptimizeParams
 from pipeline.progress import track
+from pipeline.sdf import portable_sdf
 from pipeline.tasks import (
     ContactPoints,
     ContactTask,
@@ -423,15 +424,6 @@ def _run_chunk(qpos: np.ndarray) -> list[GraspResult]:
     return [_WORKER.optimize(q) for q in qpos]
 
 
-def _portable_sdf(object_sdf: Any) -> Any:
-    """A copy of an ObjectSDF without its lazily built caches (smaller to send)."""
-    if dataclasses.is_dataclass(object_sdf) and hasattr(object_sdf, "values"):
-        fields = {f.name: getattr(object_sdf, f.name) for f in dataclasses.fields(object_sdf)
-                  if not f.name.startswith("_")}
-        return type(object_sdf)(**fields)
-    return object_sdf
-
-
 def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sdf: Any,
                   qpos: np.ndarray, params: OptimizeParams, workers: int = 1,
                   chunk: int | None = None, description: str = "optimize") -> list[GraspResult]:
@@ -448,7 +440,7 @@ def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sd
     if workers <= 1 or len(chunks) <= 1:
         optimizer = GraspOptimizer(hand_geometry, contact, object_sdf, params)
         return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
-    payload = pickle.dumps((hand_geometry, contact, _portable_sdf(object_sdf), params))
+    payload = pickle.dumps((hand_geometry, contact, portable_sdf(object_sdf), params))
     context = multiprocessing.get_context("spawn")
     results: list[GraspResult] = []
     with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context,

@@ -45,6 +45,7 @@ from pipeline.grasps import GraspSet
 from pipeline.io import write_json
 from pipeline.params.sample import SampleParams
 from pipeline.progress import track
+from pipeline.sdf import portable_sdf
 
 log = logging.getLogger("contactgrasp.sample")
 
@@ -1754,10 +1755,8 @@ def _worker_chunk(task: tuple[int, np.random.SeedSequence, int | None]) -> tuple
 
 def _portable_object(obj: Any) -> Any:
     """A copy of the prepared object whose SDF drops its lazily built caches (smaller to send)."""
-    from pipeline.optimize import _portable_sdf
-
     if dataclasses.is_dataclass(obj) and hasattr(obj, "sdf"):
-        return dataclasses.replace(obj, sdf=_portable_sdf(obj.sdf))
+        return dataclasses.replace(obj, sdf=portable_sdf(obj.sdf))
     return obj
 
 

@@ -17,8 +17,9 @@ Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -433,3 +434,13 @@ class ObjectSDF:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         dist, grad = self.query(points)
         return points - dist[:, None] * grad
+
+
+def portable_sdf(object_sdf: Any) -> Any:
+    """A copy of an ``ObjectSDF`` without its lazily built caches (the exact mesh query, the
+    grid tables), which a spawned worker rebuilds: what goes to a worker process is then the
+    grid and the mesh alone. Any other signed-distance object comes back as it is."""
+    if is_dataclass(object_sdf) and hasattr(object_sdf, "values"):
+        kept = {f.name: getattr(object_sdf, f.name) for f in fields(object_sdf) if not f.name.startswith("_")}
+        return type(object_sdf)(**kept)
+    return object_sdf
