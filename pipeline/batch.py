@@ -27,6 +27,7 @@ from pipeline.errors import ContactGraspError, InputError
 from pipeline.io import atomic_path
 from pipeline.params import Params
 from pipeline.stages import RunContext
+from pipeline.threads import use_one_blas_thread
 
 log = logging.getLogger("contactgrasp.batch")
 
@@ -178,7 +179,8 @@ class LocalExecutor:
 
     def __init__(self, jobs: int):
         self.pool = ProcessPoolExecutor(max_workers=max(1, jobs),
-                                        mp_context=multiprocessing.get_context("spawn"))
+                                        mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=use_one_blas_thread)
 
     def map(self, fn: Callable[..., TaskResult], tasks: list[Task], *args: Any) -> Iterable[TaskResult]:
         futures = [self.pool.submit(fn, t, *args) for t in tasks]
@@ -187,6 +189,12 @@ class LocalExecutor:
 
     def close(self) -> None:
         self.pool.shutdown()
+
+
+def execute_in_ray_worker(task: Task, ctx: RunContext, reports_dir: str, force: bool) -> TaskResult:
+    """:func:`execute` in a Ray worker, which runs beside others on its node: one BLAS thread."""
+    use_one_blas_thread()
+    return execute(task, ctx, reports_dir, force)
 
 
 class RayExecutor:
@@ -207,7 +215,7 @@ class RayExecutor:
             else:
                 kwargs["num_cpus"] = max(1, jobs)
             ray.init(**kwargs)
-        self.remote = ray.remote(num_cpus=1)(execute)
+        self.remote = ray.remote(num_cpus=1)(execute_in_ray_worker)
 
     def map(self, fn: Callable[..., TaskResult], tasks: list[Task], *args: Any) -> Iterable[TaskResult]:
         refs = [self.remote.remote(t, *args) for t in tasks]

@@ -59,6 +59,7 @@ from pipeline.io import write_json
 from pipeline.params.optimize import OptimizeParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
+from pipeline.threads import use_one_blas_thread
 from pipeline.tasks import (
     ContactPoints,
     ContactTask,
@@ -415,6 +416,7 @@ _WORKER: GraspOptimizer | None = None
 
 def _init_worker(payload: bytes) -> None:
     global _WORKER
+    use_one_blas_thread()
     hand_geometry, contact, object_sdf, params = pickle.loads(payload)
     _WORKER = GraspOptimizer(hand_geometry, contact, object_sdf, params)
 

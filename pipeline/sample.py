@@ -46,6 +46,7 @@ from pipeline.io import write_json
 from pipeline.params.sample import SampleParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
+from pipeline.threads import one_blas_thread, use_one_blas_thread
 
 log = logging.getLogger("contactgrasp.sample")
 
@@ -1738,6 +1739,7 @@ def _init_worker(payload: bytes) -> None:
     import pickle
 
     global _WORKER_SAMPLER, _WORKER_READY_AT
+    use_one_blas_thread()
     obj, hand, params = pickle.loads(payload)
     _WORKER_SAMPLER = GraspSampler(obj, hand, params)
     _WORKER_READY_AT = time.time()
@@ -1870,8 +1872,9 @@ class _ChunkRunner:
         feeder = threading.Thread(target=feed, name="sample-chunk-feeder", daemon=True)
         feeder.start()
         try:
-            while _LEAD_TAKES_CHUNKS and (index := claim()) is not None:
-                results[index] = _run_chunk_with(self.sampler, tasks[index])
+            with one_blas_thread():  # this process samples beside its workers
+                while _LEAD_TAKES_CHUNKS and (index := claim()) is not None:
+                    results[index] = _run_chunk_with(self.sampler, tasks[index])
         except BaseException as error:
             errors.append(error)  # no further chunks are handed out
             raise

@@ -1,0 +1,70 @@
+"""Worker processes run one BLAS thread each: two CPU-bound workers on two cores with numpy's
+default threads ran the optimizer about 6x slower (see pipeline/threads.py)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import pickle
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import pipeline.optimize as optimize_module
+import pipeline.sample as sample_module
+from pipeline.batch import LocalExecutor
+from pipeline.hands import load_hand
+from pipeline.objects import PreparedObject, prepare_object
+from pipeline.params import PrepareParams
+from pipeline.params.optimize import OptimizeParams
+from pipeline.params.sample import SampleParams
+from pipeline.sdf import portable_sdf
+from pipeline.tasks import ContactPoints, HandGeometry
+from pipeline.threads import blas_threads, one_blas_thread
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def bottle(tmp_path_factory) -> PreparedObject:
+    out = tmp_path_factory.mktemp("bottle") / "prepare"
+    prepare_object(ROOT / "objects" / "bottle" / "mesh.obj", "bottle", out, PrepareParams())
+    return PreparedObject.load(out)
+
+
+def threads_in_a_worker(initializer, *initargs) -> int:
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=initializer,
+                             initargs=initargs) as pool:
+        return pool.submit(blas_threads).result()
+
+
+def test_optimize_workers_run_one_blas_thread(bottle):
+    hand, params = load_hand("allegro"), OptimizeParams()
+    points = bottle.mesh.vertices[:64]
+    contact_map = SimpleNamespace(points=points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)),
+                                  labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
+    payload = pickle.dumps((HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
+                            portable_sdf(bottle.sdf), params))
+    assert threads_in_a_worker(optimize_module._init_worker, payload) == 1
+
+
+def test_sample_workers_run_one_blas_thread(bottle):
+    payload = pickle.dumps((sample_module._portable_object(bottle), load_hand("barrett"), SampleParams()))
+    assert threads_in_a_worker(sample_module._init_worker, payload) == 1
+
+
+def test_batch_job_processes_run_one_blas_thread():
+    executor = LocalExecutor(1)
+    try:
+        assert executor.pool.submit(blas_threads).result() == 1
+    finally:
+        executor.close()
+
+
+def test_the_sampling_process_beside_its_workers_runs_one_thread_and_gets_its_own_back():
+    before = blas_threads()
+    with one_blas_thread():
+        assert blas_threads() == 1
+    assert blas_threads() == before
