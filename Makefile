@@ -1,7 +1,7 @@
 # make demo: set up everything, run the pipeline on the bundled objects, write reports/index.html
 # make test: set up everything, run the test suite
 # make bench: set up everything, run the benchmarks into reports/benchmarks/ (with the sweeps over
-#   every bundled object, ~50 min); make bench-quick: the same without the sweeps (~10 min)
+#   every bundled object, ~55 min); make bench-quick: the same without the sweeps (~12 min)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -36,5 +36,7 @@ bench: setup
 bench-quick: setup
 	$(PY) -m benchmarks.run_all --quick
 
+# The committed reports (benchmarks/, paper_tables.*) stay; make's own outputs go.
 clean:
-	rm -rf runs reports/*/ reports/index.html
+	rm -rf runs reports/index.html
+	find reports -mindepth 1 -maxdepth 1 -type d ! -name benchmarks -exec rm -rf {} +
