@@ -3,7 +3,8 @@
 Run from the repository root: ``.venv/bin/python objects/generate.py``. The shapes are
 built with manifold3d (revolved profiles, extrusions, rounded boxes, boolean unions), so every
 mesh is closed and free of self-intersections; the script is deterministic and rewrites the
-same bytes each run. Sizes are those of real objects, in metres; every object stands or lies
+same bytes each run with one manifold3d release (another release may triangulate the same
+surface differently: tests/test_objects.py checks the surfaces, not the bytes). Sizes are those of real objects, in metres; every object stands or lies
 on z = 0 in its own frame. Each contact spec is written next to the geometry it refers to, in
 the format `contactgrasp contact --spec` reads (docs/CONTRACTS.md, issue 3).
 """

@@ -82,6 +82,9 @@ def test_unknown_bundled_names_list_what_exists():
 
 
 def test_generate_script_reproduces_the_committed_meshes():
+    """The same surfaces, not the same bytes: manifold3d releases triangulate a shape
+    differently (with 4.0 every committed mesh's vertices move by under 3 um, and the mug and
+    knife have a few vertices fewer)."""
     sys.path.insert(0, str(BUNDLED_DIR))
     try:
         import generate
@@ -91,7 +94,12 @@ def test_generate_script_reproduces_the_committed_meshes():
         shape, use, handoff = build()
         mesh = generate.to_trimesh(shape)
         assert mesh.is_watertight
-        assert generate.obj_text(mesh) == (BUNDLED_DIR / name / "mesh.obj").read_text(), name
+        committed = trimesh.load(BUNDLED_DIR / name / "mesh.obj", process=False, force="mesh")
+        for a, b in ((mesh, committed), (committed, mesh)):
+            # 10 um: far above the OBJ's 0.1 um rounding, far below what any stage resolves.
+            assert np.abs(trimesh.proximity.signed_distance(a, b.vertices)).max() < 1e-5, name
+        assert mesh.volume == pytest.approx(committed.volume, rel=1e-5), name
+        assert mesh.area == pytest.approx(committed.area, rel=1e-5), name
         assert generate.spec_text("use", use) == (BUNDLED_DIR / name / "use.json").read_text()
         assert generate.spec_text("handoff", handoff) == (BUNDLED_DIR / name / "handoff.json").read_text()
         # Hand-held sizes: larger than 5 cm, smaller than 35 cm.
