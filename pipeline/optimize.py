@@ -59,7 +59,6 @@ from pipeline.io import write_json
 from pipeline.params.optimize import OptimizeParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
-from pipeline.threads import use_one_blas_thread
 from pipeline.tasks import (
     ContactPoints,
     ContactTask,
@@ -72,6 +71,7 @@ from pipeline.tasks import (
     SurfaceInsideTask,
     ThumbContactTask,
 )
+from pipeline.threads import use_one_blas_thread
 
 log = logging.getLogger("contactgrasp.optimize")
 
