@@ -193,7 +193,9 @@ def main() -> None:
                      float(np.mean([r.l_grasp for r in warm_results])),
                      float(np.mean([r.iterations for r in warm_results])), "", ""])
         # The same warm optimizer on the numpy code (numba kernels off): the kernels' share
-        # of the speed-up, in this run; its results differ from the compiled ones by rounding.
+        # of the speed-up, in this run. Its exact mesh query tests the triangles of the
+        # nearest surface samples, the compiled one every triangle (within 0.2 um), and
+        # LM paths amplify such differences: compare the medians, not grasp by grasp.
         numpy_rate, numpy_gap = None, None
         if kernels.AVAILABLE:
             kernels.AVAILABLE = False
@@ -283,7 +285,7 @@ cores for Allegro.
                  "mean iterations (scipy: evaluations)", "L_grasp decreased", "max penetration mm"], rows)}
 
 - Compiled kernels (numba, `pipeline/kernels.py`): {"on" if kernels.AVAILABLE else "OFF (numba missing)"}.
-  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; final L differs by at most {numpy_gap:.1e} (rounding)."}
+  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; largest difference of a grasp's final L {numpy_gap:.1e} (the two exact mesh queries differ by up to 0.2 um, which moves some LM paths; the medians are in the table)."}
   A fresh process (imports and optimizer {cached[0]:.2f} s): first grasp {cold[1]:.2f} s with an
   empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
   with the cache filled; a second grasp {cached[2]:.3f} s.

@@ -318,59 +318,237 @@ def trilinear(table, shape, origin, spacing, points):
 
 
 @_compile
-def closest_on_triangle(px, py, pz, vertices, ia, ib, ic, out):
-    """Closest point of triangle (a, b, c) = vertices[ia, ib, ic] to p (Ericson 5.1.5);
-    out[:3] = point, returns the feature code (0 face, 1-3 vertex a/b/c, 4 edge ab, 5 edge
-    bc, 6 edge ca)."""
-    a0, a1, a2 = vertices[ia, 0], vertices[ia, 1], vertices[ia, 2]
-    b0, b1, b2 = vertices[ib, 0], vertices[ib, 1], vertices[ib, 2]
-    c0, c1, c2 = vertices[ic, 0], vertices[ic, 1], vertices[ic, 2]
+def closest_on_corners(px, py, pz, a0, a1, a2, b0, b1, b2, c0, c1, c2):
+    """Closest point of triangle (a, b, c) to p (Ericson 5.1.5).
+
+    Returns:
+        (x, y, z, feature): the point and its feature code (0 face, 1-3 vertex a/b/c,
+        4 edge ab, 5 edge bc, 6 edge ca).
+    """
     abx, aby, abz = b0 - a0, b1 - a1, b2 - a2
     acx, acy, acz = c0 - a0, c1 - a1, c2 - a2
     apx, apy, apz = px - a0, py - a1, pz - a2
     d1 = abx * apx + aby * apy + abz * apz
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0 and d2 <= 0:
-        out[0], out[1], out[2] = a0, a1, a2
-        return 1
+        return a0, a1, a2, 1
     bpx, bpy, bpz = px - b0, py - b1, pz - b2
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0 and d4 <= d3:
-        out[0], out[1], out[2] = b0, b1, b2
-        return 2
+        return b0, b1, b2, 2
     vc = d1 * d4 - d3 * d2
     if vc <= 0 and d1 >= 0 and d3 <= 0:
         t = d1 / (d1 - d3) if d1 - d3 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0], out[1], out[2] = a0 + abx * t, a1 + aby * t, a2 + abz * t
-        return 4
+        return a0 + abx * t, a1 + aby * t, a2 + abz * t, 4
     cpx, cpy, cpz = px - c0, py - c1, pz - c2
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0 and d5 <= d6:
-        out[0], out[1], out[2] = c0, c1, c2
-        return 3
+        return c0, c1, c2, 3
     vb = d5 * d2 - d1 * d6
     if vb <= 0 and d2 >= 0 and d6 <= 0:
         t = d2 / (d2 - d6) if d2 - d6 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0], out[1], out[2] = a0 + acx * t, a1 + acy * t, a2 + acz * t
-        return 6
+        return a0 + acx * t, a1 + acy * t, a2 + acz * t, 6
     va = d3 * d6 - d5 * d4
     e43, e56 = d4 - d3, d5 - d6
     if va <= 0 and e43 >= 0 and e56 >= 0:
         t = e43 / (e43 + e56) if e43 + e56 != 0 else 0.0
         t = min(max(t, 0.0), 1.0)
-        out[0] = b0 + (c0 - b0) * t
-        out[1] = b1 + (c1 - b1) * t
-        out[2] = b2 + (c2 - b2) * t
-        return 5
+        return b0 + (c0 - b0) * t, b1 + (c1 - b1) * t, b2 + (c2 - b2) * t, 5
     denom = va + vb + vc
     v = vb / denom if denom != 0 else 0.0
     w = vc / denom if denom != 0 else 0.0
-    out[0], out[1], out[2] = a0 + abx * v + acx * w, a1 + aby * v + acy * w, a2 + abz * v + acz * w
-    return 0
+    return a0 + abx * v + acx * w, a1 + aby * v + acy * w, a2 + abz * v + acz * w, 0
+
+
+@_compile
+def closest_on_triangle(px, py, pz, vertices, ia, ib, ic, out):
+    """:func:`closest_on_corners` of triangle vertices[ia, ib, ic]; out[:3] = the point,
+    returns the feature code."""
+    x, y, z, feature = closest_on_corners(
+        px, py, pz, vertices[ia, 0], vertices[ia, 1], vertices[ia, 2], vertices[ib, 0], vertices[ib, 1],
+        vertices[ib, 2], vertices[ic, 0], vertices[ic, 1], vertices[ic, 2])
+    out[0], out[1], out[2] = x, y, z
+    return feature
+
+
+BVH_LEAF_FACES = 4
+"""Faces per leaf of :func:`build_bvh`'s tree (4 and 8 measure the same; 2 and 16 slower)."""
+
+
+@_compile
+def build_bvh(vertices, faces, leaf_faces):
+    """A bounding-volume hierarchy over a triangle mesh for exact nearest-triangle search.
+
+    Nodes are split at the median centroid along the longest side of their centroid box,
+    down to ``leaf_faces`` faces. Nodes are stored depth first: a node's left child is the
+    next node, ``right[node]`` its right child.
+
+    Args:
+        vertices: (V, 3), faces: (F, 3) the mesh.
+        leaf_faces: most faces in a leaf.
+
+    Returns:
+        boxes: (M, 6) node boxes (lower corner, upper corner); right: (M,) right child
+        (-1 at leaves); start, count: (M,) a leaf holds slots ``start:start + count``
+        (count 0 at inner nodes); order: (F,) the face in every slot; corners: (F, 9) the
+        corners a, b, c of every slot's face (leaf order, so a leaf's triangles are
+        contiguous in memory: twice as fast as gathering them through ``faces``).
+    """
+    f = len(faces)
+    box_lo = np.empty((f, 3))
+    box_hi = np.empty((f, 3))
+    centroid = np.empty((f, 3))
+    for i in range(f):
+        for k in range(3):
+            a, b, c = vertices[faces[i, 0], k], vertices[faces[i, 1], k], vertices[faces[i, 2], k]
+            box_lo[i, k] = min(a, min(b, c))
+            box_hi[i, k] = max(a, max(b, c))
+            centroid[i, k] = (a + b + c) / 3.0
+    order = np.arange(f)
+    capacity = max(2 * f, 1)
+    boxes = np.empty((capacity, 6))
+    right = np.full(capacity, -1, dtype=np.int64)
+    start = np.zeros(capacity, dtype=np.int64)
+    count = np.zeros(capacity, dtype=np.int64)
+    # Work items (first, end, parent, is_right); popping the left child right after its
+    # parent gives it the next node index.
+    stack = np.empty((128, 4), dtype=np.int64)
+    stack[0, 0], stack[0, 1], stack[0, 2], stack[0, 3] = 0, f, -1, 0
+    depth = 1
+    nodes = 0
+    c_lo = np.empty(3)
+    c_hi = np.empty(3)
+    while depth > 0:
+        depth -= 1
+        first, end, parent, is_right = stack[depth, 0], stack[depth, 1], stack[depth, 2], stack[depth, 3]
+        node = nodes
+        nodes += 1
+        if is_right:
+            right[parent] = node
+        for k in range(3):
+            boxes[node, k], boxes[node, 3 + k] = np.inf, -np.inf
+            c_lo[k], c_hi[k] = np.inf, -np.inf
+        for j in range(first, end):
+            face = order[j]
+            for k in range(3):
+                boxes[node, k] = min(boxes[node, k], box_lo[face, k])
+                boxes[node, 3 + k] = max(boxes[node, 3 + k], box_hi[face, k])
+                c_lo[k] = min(c_lo[k], centroid[face, k])
+                c_hi[k] = max(c_hi[k], centroid[face, k])
+        if end - first <= leaf_faces:
+            start[node], count[node] = first, end - first
+            continue
+        axis = 0
+        for k in range(1, 3):
+            if c_hi[k] - c_lo[k] > c_hi[axis] - c_lo[axis]:
+                axis = k
+        members = order[first:end].copy()
+        ranked = np.argsort(centroid[members, axis], kind="mergesort")
+        for j in range(end - first):
+            order[first + j] = members[ranked[j]]
+        middle = first + (end - first) // 2
+        stack[depth, 0], stack[depth, 1], stack[depth, 2], stack[depth, 3] = middle, end, node, 1
+        stack[depth + 1, 0], stack[depth + 1, 1], stack[depth + 1, 2], stack[depth + 1, 3] = first, middle, node, 0
+        depth += 2
+    corners = np.empty((f, 9))
+    for j in range(f):
+        for corner in range(3):
+            for k in range(3):
+                corners[j, 3 * corner + k] = vertices[faces[order[j], corner], k]
+    return boxes[:nodes].copy(), right[:nodes].copy(), start[:nodes].copy(), count[:nodes].copy(), order, corners
+
+
+@_compile
+def _box_distance2(px, py, pz, boxes, node):
+    dx = max(boxes[node, 0] - px, max(0.0, px - boxes[node, 3]))
+    dy = max(boxes[node, 1] - py, max(0.0, py - boxes[node, 4]))
+    dz = max(boxes[node, 2] - pz, max(0.0, pz - boxes[node, 5]))
+    return dx * dx + dy * dy + dz * dz
+
+
+@_compile
+def bvh_nearest_triangles(points, boxes, right, start, count, order, corners, feature_normals):
+    """Exact signed distance to the mesh (``MeshDistance.query`` with a :func:`build_bvh` tree).
+
+    Branch and bound: a node is opened only if its box is nearer than the best triangle
+    so far, the nearer child first, so the nearest triangle of the whole mesh is found
+    (of equally near ones, the first reached). Answers as :func:`nearest_triangles` does
+    with every face a candidate.
+
+    Returns:
+        dist (N,), closest (N, 3), direction (N, 3) outward unit, face (N,).
+    """
+    n = len(points)
+    dist = np.empty(n)
+    closest = np.empty((n, 3))
+    direction = np.empty((n, 3))
+    face_out = np.empty(n, dtype=np.int64)
+    best_point = np.empty(3)
+    stack = np.empty(256, dtype=np.int64)
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        best = np.inf
+        best_slot, best_feature = 0, 0
+        stack[0] = 0
+        depth = 1
+        while depth > 0:
+            depth -= 1
+            node = stack[depth]
+            if _box_distance2(px, py, pz, boxes, node) >= best:
+                continue
+            if count[node] > 0:
+                for j in range(start[node], start[node] + count[node]):
+                    x, y, z, feature = closest_on_corners(
+                        px, py, pz, corners[j, 0], corners[j, 1], corners[j, 2], corners[j, 3], corners[j, 4],
+                        corners[j, 5], corners[j, 6], corners[j, 7], corners[j, 8])
+                    d2 = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
+                    if d2 < best:
+                        best, best_slot, best_feature = d2, j, feature
+                        best_point[0], best_point[1], best_point[2] = x, y, z
+                continue
+            left_child, right_child = node + 1, right[node]
+            d_left = _box_distance2(px, py, pz, boxes, left_child)
+            d_right = _box_distance2(px, py, pz, boxes, right_child)
+            # The nearer child goes on top of the stack: it is opened first.
+            near_child, far_child, d_near, d_far = left_child, right_child, d_left, d_right
+            if d_right < d_left:
+                near_child, far_child, d_near, d_far = right_child, left_child, d_right, d_left
+            if d_far < best:
+                stack[depth] = far_child
+                depth += 1
+            if d_near < best:
+                stack[depth] = near_child
+                depth += 1
+        _signed_answer(px, py, pz, best, order[best_slot], best_feature, best_point, feature_normals, i, dist,
+                       closest, direction, face_out)
+    return dist, closest, direction, face_out
+
+
+@_compile
+def _signed_answer(px, py, pz, best, best_face, best_feature, best_point, feature_normals, i, dist, closest,
+                   direction, face_out):
+    """Row i of a nearest-triangle answer from the closest point found (squared distance
+    ``best``): the sign from the closest feature's pseudo-normal, the outward direction."""
+    nx = feature_normals[best_face, best_feature, 0]
+    ny = feature_normals[best_face, best_feature, 1]
+    nz = feature_normals[best_face, best_feature, 2]
+    ox, oy, oz = px - best_point[0], py - best_point[1], pz - best_point[2]
+    unsigned = np.sqrt(best)
+    sign = -1.0 if ox * nx + oy * ny + oz * nz < 0 else 1.0
+    if unsigned > 1e-9:
+        direction[i, 0] = ox / unsigned * sign
+        direction[i, 1] = oy / unsigned * sign
+        direction[i, 2] = oz / unsigned * sign
+    else:
+        norm = max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
+        direction[i, 0], direction[i, 1], direction[i, 2] = nx / norm, ny / norm, nz / norm
+    dist[i] = sign * unsigned
+    closest[i, 0], closest[i, 1], closest[i, 2] = best_point[0], best_point[1], best_point[2]
+    face_out[i] = best_face
 
 
 @_compile
@@ -406,22 +584,8 @@ def nearest_triangles(points, candidates, vertices, faces, feature_normals):
             if d2 < best:  # strict: the first of equal candidates wins, as argmin
                 best, best_face, best_feature = d2, f, feature
                 best_point[0], best_point[1], best_point[2] = cp[0], cp[1], cp[2]
-        nx = feature_normals[best_face, best_feature, 0]
-        ny = feature_normals[best_face, best_feature, 1]
-        nz = feature_normals[best_face, best_feature, 2]
-        ox, oy, oz = px - best_point[0], py - best_point[1], pz - best_point[2]
-        unsigned = np.sqrt(best)
-        sign = -1.0 if ox * nx + oy * ny + oz * nz < 0 else 1.0
-        if unsigned > 1e-9:
-            direction[i, 0] = ox / unsigned * sign
-            direction[i, 1] = oy / unsigned * sign
-            direction[i, 2] = oz / unsigned * sign
-        else:
-            norm = max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
-            direction[i, 0], direction[i, 1], direction[i, 2] = nx / norm, ny / norm, nz / norm
-        dist[i] = sign * unsigned
-        closest[i, 0], closest[i, 1], closest[i, 2] = best_point[0], best_point[1], best_point[2]
-        face_out[i] = best_face
+        _signed_answer(px, py, pz, best, best_face, best_feature, best_point, feature_normals, i, dist, closest,
+                       direction, face_out)
     return dist, closest, direction, face_out
 
 

@@ -2,12 +2,15 @@
 
 Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
 
-* :class:`MeshDistance` is exact. Candidate triangles come from a KD-tree over dense surface
+* :class:`MeshDistance` is exact. Compiled (numba), a bounding-volume hierarchy over the
+  triangles finds the nearest triangle of the whole mesh by branch and bound (~1-4 us a
+  point near the surface, 8-10x the KD-tree path below on the optimizer's few dozen points
+  per call). Without numba, candidate triangles come from a KD-tree over dense surface
   samples (every triangle owns a sample at its centroid and near each corner, so small and
-  skinny triangles are never missed); the exact point-triangle distance is taken over the
-  candidates, and the sign comes from the angle-weighted pseudo-normal of the closest
-  feature (face, edge or vertex), which is exact for a closed, consistently wound mesh
-  (Baerentzen and Aanaes 2005) and needs no ray casting.
+  skinny triangles are rarely missed: within 0.2 um of the nearest on the bundled
+  objects). The sign comes from the angle-weighted pseudo-normal of the closest feature
+  (face, edge or vertex), which is exact for a closed, consistently wound mesh (Baerentzen
+  and Aanaes 2005) and needs no ray casting.
 * :class:`ObjectSDF` samples :class:`MeshDistance` once on a regular grid around the object
   and answers queries inside the grid by trilinear interpolation (of the distance and of its
   central-difference gradient, ~1 M points/s); points outside the grid, and points within one
@@ -88,7 +91,8 @@ class MeshDistance:
     Args:
         mesh: the surface (metres). Closed and consistently wound for a meaningful sign.
         max_edge_m: edges longer than this are split before sampling, metres.
-        candidates: nearest samples whose triangles are tested exactly per query.
+        candidates: nearest samples whose triangles are tested exactly per query (the
+            numpy path, and the grid build's reuse of its neighbours' triangles).
     """
 
     def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float = 0.005, candidates: int = 8):
@@ -127,7 +131,24 @@ class MeshDistance:
         bary = np.array([[1 / 3, 1 / 3, 1 / 3], [0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]])
         samples = np.einsum("sk,fkd->fsd", bary, tri).reshape(-1, 3)
         self._sample_faces = np.repeat(np.arange(len(self.faces)), len(bary))
-        self._tree = cKDTree(samples)
+        self._samples = samples
+        self._kd_tree: cKDTree | None = None
+        self._bvh: tuple | None = None
+
+    @property
+    def _tree(self) -> cKDTree:
+        """KD-tree over the surface samples (the numpy path's candidates; the grid build's
+        band test), built on first use."""
+        if self._kd_tree is None:
+            self._kd_tree = cKDTree(self._samples)
+        return self._kd_tree
+
+    def _hierarchy(self) -> tuple:
+        """The compiled path's bounding-volume hierarchy (:func:`pipeline.kernels.build_bvh`),
+        built on first use."""
+        if self._bvh is None:
+            self._bvh = kernels.build_bvh(self.vertices, self.faces, kernels.BVH_LEAF_FACES)
+        return self._bvh
 
     def query(self, points: np.ndarray, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distance (N,), closest surface point (N,3) and outward unit direction (N,3).
@@ -159,6 +180,9 @@ class MeshDistance:
         return dist, closest, normal, face
 
     def _query_chunk(self, p: np.ndarray, cand: np.ndarray | None):
+        if cand is None and kernels.AVAILABLE:
+            # Every face a candidate: the nearest triangle of the mesh, by branch and bound.
+            return kernels.bvh_nearest_triangles(np.ascontiguousarray(p), *self._hierarchy(), self._feature_normals)
         if cand is None:
             k = min(self.candidates, self._tree.n)
             _, idx = self._tree.query(p, k=k)

@@ -135,19 +135,51 @@ def test_save_and_load_round_trip(tmp_path, box_sdf_grid):
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
     """The compiled grid lookup and exact triangle pass (pipeline.kernels) answer as the
-    numpy code does, to rounding: in the grid, in the exact band, outside the grid."""
+    numpy code does: to rounding on the same candidate triangles and in the grid; the
+    compiled exact query (every triangle, by branch and bound) and the numpy one (the
+    triangles of the nearest surface samples) agree to a micrometre and in sign."""
     mesh = trimesh.load(bundled_mesh("mug"), force="mesh")
     sdf = ObjectSDF.build(mesh)
     rng = np.random.default_rng(7)
     points = np.concatenate([mesh.sample(400, seed=8) + rng.normal(scale=0.004, size=(400, 3)),
                              rng.uniform(mesh.bounds[0] - 0.08, mesh.bounds[1] + 0.08, size=(400, 3))])
-    compiled = [sdf.query(points), sdf.query(points, exact_band=False), sdf.exact.query(points),
-                sdf.in_grid(points)]
+    exact = sdf.exact
+    _, nearest_samples = exact._tree.query(points, k=exact.candidates)
+    candidates = exact._sample_faces[nearest_samples]
+    compiled = [sdf.query(points), sdf.query(points, exact_band=False), exact.query(points),
+                sdf.in_grid(points), exact.query_with_faces(points, candidate_faces=candidates)]
     monkeypatch.setattr(kernels, "AVAILABLE", False)
-    reference = [sdf.query(points), sdf.query(points, exact_band=False), sdf.exact.query(points),
-                 sdf.in_grid(points)]
-    assert 0 < reference[3].sum() < len(points)  # both inside and outside the grid
+    reference = [sdf.query(points), sdf.query(points, exact_band=False), exact.query(points),
+                 sdf.in_grid(points), exact.query_with_faces(points, candidate_faces=candidates)]
+    inside = reference[3]
+    assert 0 < inside.sum() < len(points)  # both inside and outside the grid
+    assert np.array_equal(compiled[3], inside)
+    for a, b in zip(compiled[4], reference[4]):  # the triangle pass on the same candidates
+        assert np.allclose(a, b, rtol=0, atol=1e-12)
+    for a, b in zip(compiled[1], reference[1]):  # grid alone inside it
+        assert np.allclose(a[inside], b[inside], rtol=0, atol=1e-12)
     for got, want in zip(compiled[:3], reference[:3]):
-        for a, b in zip(got, want):
-            assert np.allclose(a, b, rtol=0, atol=1e-12)
-    assert np.array_equal(compiled[3], reference[3])
+        assert np.allclose(got[0], want[0], rtol=0, atol=1e-6)
+        clear = np.abs(want[0]) > 1e-6
+        assert np.array_equal(np.sign(got[0][clear]), np.sign(want[0][clear]))
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_exact_query_finds_the_nearest_triangle_of_the_whole_mesh(knife):
+    """The bounding-volume hierarchy prunes no triangle that matters: near the blade, deep
+    inside the handle and far outside the grid, the distance equals brute force over every
+    triangle of the mesh, and the closest point returned lies at that distance."""
+    distance = MeshDistance(knife)
+    rng = np.random.default_rng(11)
+    points = np.concatenate([knife.sample(300, seed=12) + rng.normal(scale=0.003, size=(300, 3)),
+                             rng.uniform(knife.bounds[0] - 0.2, knife.bounds[1] + 0.2, size=(200, 3))])
+    dist, closest, direction = distance.query(points)
+    tri = knife.triangles
+    truth = np.concatenate([
+        np.linalg.norm(closest_point_on_triangles(q[:, None], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])[0]
+                       - q[:, None], axis=2).min(1) for q in np.array_split(points, 25)])
+    assert np.allclose(np.abs(dist), truth, rtol=0, atol=1e-12)
+    assert np.allclose(np.linalg.norm(points - closest, axis=1), truth, rtol=0, atol=1e-12)
+    assert np.allclose(np.linalg.norm(direction, axis=1), 1.0)
+    clear = truth > 1e-4
+    assert np.array_equal(dist[clear] < 0, knife.contains(points[clear]))  # the sign: inside is negative
