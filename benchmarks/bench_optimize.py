@@ -194,8 +194,9 @@ def main() -> None:
                      float(np.mean([r.iterations for r in warm_results])), "", ""])
         # The same warm optimizer on the numpy code (numba kernels off): the kernels' share
         # of the speed-up, in this run. Its exact mesh query tests the triangles of the
-        # nearest surface samples, the compiled one every triangle (within 0.2 um), and
-        # LM paths amplify such differences: compare the medians, not grasp by grasp.
+        # nearest surface samples, the compiled one every triangle (they differ at some
+        # points, by up to 0.6 mm: bench_prepare.md), and LM paths amplify such
+        # differences: compare the medians, not grasp by grasp.
         numpy_rate, numpy_gap = None, None
         if kernels.AVAILABLE:
             kernels.AVAILABLE = False
@@ -285,7 +286,7 @@ cores for Allegro.
                  "mean iterations (scipy: evaluations)", "L_grasp decreased", "max penetration mm"], rows)}
 
 - Compiled kernels (numba, `pipeline/kernels.py`): {"on" if kernels.AVAILABLE else "OFF (numba missing)"}.
-  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; largest difference of a grasp's final L {numpy_gap:.1e} (the two exact mesh queries differ by up to 0.2 um, which moves some LM paths; the medians are in the table)."}
+  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; largest difference of a grasp's final L {numpy_gap:.1e} (the numpy path's exact mesh query misses the nearest triangle at some points, by up to 0.6 mm (prepare.md), which moves some LM paths; the medians are in the table)."}
   A fresh process (imports and optimizer {cached[0]:.2f} s): first grasp {cold[1]:.2f} s with an
   empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
   with the cache filled; a second grasp {cached[2]:.3f} s.

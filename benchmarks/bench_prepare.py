@@ -5,7 +5,10 @@ Writes reports/benchmarks/prepare.md. Methods compared in the same run, on the s
 
 * ``ObjectSDF`` (the choice): trilinear grid, exact within one cell of the surface and off the grid;
 * ``ObjectSDF`` grid only (``exact_band_cells = 0``): trilinear everywhere inside the grid;
-* ``MeshDistance``: the exact query (KD-tree candidates, point-triangle distance, pseudo-normal sign);
+* ``MeshDistance``: the exact query (compiled: the nearest triangle of the mesh by a bounding-volume
+  hierarchy; point-triangle distance, pseudo-normal sign), and as its baseline the numpy path's
+  candidates (the triangles of the 8 nearest surface samples, from a KD-tree) through the same
+  compiled triangle pass, on the whole point set and in calls of the optimizer's size;
 * ``trimesh.proximity.signed_distance``: the baseline the issue names.
 """
 
@@ -68,6 +71,7 @@ def sdf_rows(root: Path) -> list[list[object]]:
                 ("ObjectSDF (grid + exact band)", obj.sdf.signed_distance, points),
                 ("ObjectSDF grid only", grid_only.signed_distance, points),
                 ("MeshDistance (exact)", lambda p: exact.query(p)[0], points),
+                ("MeshDistance, KD-tree candidates (baseline)", lambda p: kd_candidates_query(exact, p), points),
                 # trimesh refuses far points (MemoryError on candidate faces) and is slow: a subset.
                 ("trimesh.proximity.signed_distance", lambda p: -trimesh.proximity.signed_distance(mesh, p),
                  points[np.argsort(np.abs(truth))[: N_TRIMESH]] if label.startswith("uniform") else points[:N_TRIMESH]),
@@ -81,12 +85,44 @@ def sdf_rows(root: Path) -> list[list[object]]:
     return rows
 
 
+def kd_candidates_query(exact: MeshDistance, points: np.ndarray) -> np.ndarray:
+    """Signed distances from the triangles of the nearest surface samples (the numpy path's
+    candidates, found by the KD-tree), through the same triangle pass as the exact query."""
+    _, nearest = exact._tree.query(points, k=exact.candidates)
+    return exact.query_with_faces(points, candidate_faces=exact._sample_faces[nearest])[0]
+
+
+def small_call_rows(root: Path, size: int = 45, calls: int = 400) -> list[list[object]]:
+    """Microseconds per call of ``size`` points near the surface (the optimizer asks the
+    exact query for a few dozen hand samples per configuration), both exact methods."""
+    rows = []
+    rng = np.random.default_rng(1)
+    for name in SDF_OBJECTS:
+        mesh = PreparedObject.load(root / name).mesh
+        exact = MeshDistance(mesh)
+        batches = [mesh.sample(size, seed=int(seed)) + rng.normal(scale=0.002, size=(size, 3))
+                   for seed in rng.integers(0, 2**31, size=calls)]
+        timings = []
+        for fn in (lambda p: exact.query(p)[0], lambda p: kd_candidates_query(exact, p)):
+            fn(batches[0])  # builds the hierarchy or the KD-tree, compiles
+            best = np.inf
+            for _ in range(3):
+                start = time.perf_counter()
+                for batch in batches:
+                    fn(batch)
+                best = min(best, time.perf_counter() - start)
+            timings.append(1e6 * best / calls)
+        rows.append([name, len(exact.faces), size, timings[0], timings[1], timings[1] / timings[0]])
+    return rows
+
+
 def main() -> None:
     logging.getLogger("contactgrasp").setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         prep = prepare_times(root)
         sdf = sdf_rows(root)
+        small = small_call_rows(root)
     total = sum(r[5] for r in prep)
     body = "\n\n".join([
         "## Prepare time per bundled object (default PrepareParams)",
@@ -97,6 +133,10 @@ def main() -> None:
         f"trimesh runs on {N_TRIMESH} points (for the uniform set: the ones nearest the surface, "
         "since it raises MemoryError on far points).",
         markdown_table(["object", "points", "method", "n", "points/s", "max err mm", "p99 err mm", "sign flips"], sdf),
+        "Calls of the optimizer's size (45 points within ~2 mm of the surface; best of 3 passes over 400 "
+        "calls): the exact query against its baseline, the KD-tree candidates, in the same run.",
+        markdown_table(["object", "faces (split)", "points per call", "exact us per call",
+                        "KD-tree candidates us per call", "speed-up"], small),
         "## Choice",
         "ObjectSDF: a trilinear grid (<= 3 mm cells) answers most queries; points within one cell of "
         "the surface and off the grid go to the exact query. Grid only is fastest but flips the sign "

@@ -6,9 +6,9 @@ Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
   triangles finds the nearest triangle of the whole mesh by branch and bound (~1-4 us a
   point near the surface, 8-10x the KD-tree path below on the optimizer's few dozen points
   per call). Without numba, candidate triangles come from a KD-tree over dense surface
-  samples (every triangle owns a sample at its centroid and near each corner, so small and
-  skinny triangles are rarely missed: within 0.2 um of the nearest on the bundled
-  objects). The sign comes from the angle-weighted pseudo-normal of the closest feature
+  samples (every triangle owns a sample at its centroid and near each corner); they
+  usually hold the nearest triangle but not always: bench_prepare.md measures misses of up
+  to 0.6 mm near the surface of the bundled objects, and a sign flip in 100,000 points). The sign comes from the angle-weighted pseudo-normal of the closest feature
   (face, edge or vertex), which is exact for a closed, consistently wound mesh (Baerentzen
   and Aanaes 2005) and needs no ray casting.
 * :class:`ObjectSDF` samples :class:`MeshDistance` once on a regular grid around the object

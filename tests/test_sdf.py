@@ -137,7 +137,8 @@ def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
     """The compiled grid lookup and exact triangle pass (pipeline.kernels) answer as the
     numpy code does: to rounding on the same candidate triangles and in the grid; the
     compiled exact query (every triangle, by branch and bound) and the numpy one (the
-    triangles of the nearest surface samples) agree to a micrometre and in sign."""
+    triangles of the nearest surface samples) agree to a micrometre and in sign on
+    these points (elsewhere the candidates can miss: bench_prepare.md)."""
     mesh = trimesh.load(bundled_mesh("mug"), force="mesh")
     sdf = ObjectSDF.build(mesh)
     rng = np.random.default_rng(7)
