@@ -88,8 +88,7 @@ def sdf_rows(root: Path) -> list[list[object]]:
 def kd_candidates_query(exact: MeshDistance, points: np.ndarray) -> np.ndarray:
     """Signed distances from the triangles of the nearest surface samples (the numpy path's
     candidates, found by the KD-tree), through the same triangle pass as the exact query."""
-    _, nearest = exact._tree.query(points, k=exact.candidates)
-    return exact.query_with_faces(points, candidate_faces=exact._sample_faces[nearest])[0]
+    return exact.query_with_faces(points, candidate_faces=exact.sample_candidates(points))[0]
 
 
 def small_call_rows(root: Path, size: int = 45, calls: int = 400) -> list[list[object]]:

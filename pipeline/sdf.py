@@ -3,14 +3,15 @@
 Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
 
 * :class:`MeshDistance` is exact. Compiled (numba), a bounding-volume hierarchy over the
-  triangles finds the nearest triangle of the whole mesh by branch and bound (~1-4 us a
-  point near the surface, 8-10x the KD-tree path below on the optimizer's few dozen points
-  per call). Without numba, candidate triangles come from a KD-tree over dense surface
-  samples (every triangle owns a sample at its centroid and near each corner); they
-  usually hold the nearest triangle but not always: bench_prepare.md measures misses of up
-  to 0.6 mm near the surface of the bundled objects, and a sign flip in 100,000 points). The sign comes from the angle-weighted pseudo-normal of the closest feature
-  (face, edge or vertex), which is exact for a closed, consistently wound mesh (Baerentzen
-  and Aanaes 2005) and needs no ray casting.
+  triangles finds the nearest triangle of the whole mesh by branch and bound (2.7-4.7x the
+  KD-tree candidates below on the optimizer's 45-point calls, 9-10x on points spread
+  around the object: bench_prepare.md). Without numba, candidate triangles come from a
+  KD-tree over dense surface samples (every triangle owns a sample at its centroid and near
+  each corner); they usually hold the nearest triangle but not always (misses of up to
+  0.6 mm near the surface of the bundled objects, a sign flip in 100,000 points). The sign
+  comes from the angle-weighted pseudo-normal of the closest feature (face, edge or
+  vertex), which is exact for a closed, consistently wound mesh (Baerentzen and Aanaes
+  2005) and needs no ray casting.
 * :class:`ObjectSDF` samples :class:`MeshDistance` once on a regular grid around the object
   and answers queries inside the grid by trilinear interpolation (of the distance and of its
   central-difference gradient, ~1 M points/s); points outside the grid, and points within one
@@ -150,6 +151,13 @@ class MeshDistance:
             self._bvh = kernels.build_bvh(self.vertices, self.faces, kernels.BVH_LEAF_FACES)
         return self._bvh
 
+    def sample_candidates(self, points: np.ndarray) -> np.ndarray:
+        """(N, k) the triangles of the ``candidates`` surface samples nearest to each point
+        (N, 3): the numpy path's candidates, which :meth:`query_with_faces` also takes."""
+        k = min(self.candidates, self._tree.n)
+        _, nearest = self._tree.query(points, k=k)
+        return np.take(self._sample_faces, np.asarray(nearest).reshape(len(points), k))
+
     def query(self, points: np.ndarray, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distance (N,), closest surface point (N,3) and outward unit direction (N,3).
 
@@ -184,9 +192,7 @@ class MeshDistance:
             # Every face a candidate: the nearest triangle of the mesh, by branch and bound.
             return kernels.bvh_nearest_triangles(np.ascontiguousarray(p), *self._hierarchy(), self._feature_normals)
         if cand is None:
-            k = min(self.candidates, self._tree.n)
-            _, idx = self._tree.query(p, k=k)
-            cand = np.take(self._sample_faces, idx.reshape(len(p), k))  # (N,k), all valid
+            cand = self.sample_candidates(p)  # all valid
             valid = None
         else:
             valid = cand >= 0

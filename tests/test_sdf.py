@@ -145,8 +145,7 @@ def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
     points = np.concatenate([mesh.sample(400, seed=8) + rng.normal(scale=0.004, size=(400, 3)),
                              rng.uniform(mesh.bounds[0] - 0.08, mesh.bounds[1] + 0.08, size=(400, 3))])
     exact = sdf.exact
-    _, nearest_samples = exact._tree.query(points, k=exact.candidates)
-    candidates = exact._sample_faces[nearest_samples]
+    candidates = exact.sample_candidates(points)
     compiled = [sdf.query(points), sdf.query(points, exact_band=False), exact.query(points),
                 sdf.in_grid(points), exact.query_with_faces(points, candidate_faces=candidates)]
     monkeypatch.setattr(kernels, "AVAILABLE", False)
