@@ -25,5 +25,8 @@ if [ "$(id -u)" -ne 0 ]; then
 fi
 echo "install_system_deps: installing ${missing[*]}"
 export DEBIAN_FRONTEND=noninteractive
-$sudo apt-get update -qq
-$sudo apt-get install -y -qq --no-install-recommends "${missing[@]}"
+# Another apt run (a second checkout's setup, unattended upgrades) holds the dpkg lock for a
+# while: wait for it instead of failing the setup.
+wait_for_lock=(-o DPkg::Lock::Timeout=600)
+$sudo apt-get "${wait_for_lock[@]}" update -qq
+$sudo apt-get "${wait_for_lock[@]}" install -y -qq --no-install-recommends "${missing[@]}"
