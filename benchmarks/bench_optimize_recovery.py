@@ -54,6 +54,11 @@ VARIANTS = {
 """Variants run on the same trials: OptimizeParams overrides (the stage default drives a
 penetrating start out of the object first; the first two variants are the optimizer
 without that phase, as it was before)."""
+BAND_SWEEP_M = (0.002, 0.003, 0.005, 0.01, 0.015, 0.02)
+"""Contact band widths of the band sweep (issue-size starts, drive-out): the demo map's
+contact distance, the attraction tolerance and the repulsion distance all set to it. A
+narrower band pins the parts closer but gives fewer attractive points; a wider one more
+points but a wider set of poses of zero L."""
 ISSUE = Perturbation()
 HOPS = 16
 PERTURBATIONS = {
@@ -64,6 +69,7 @@ PERTURBATIONS = {
     "joints only: 0.1 rad": (ISSUE.scaled(0.0, 0.0, 1.0), 0),
     "from the demo": (ISSUE.scaled(0.0, 0.0, 0.0), 0),
 }
+ISSUE_KIND = next(iter(PERTURBATIONS))
 """Start sizes: (perturbation, basin hops after the first optimization)."""
 CRITERION = RecoveryCriterion()
 BOUND_MM = 2.0
@@ -72,26 +78,57 @@ BOUND_MM = 2.0
 _CACHE: dict = {}
 
 
-def trial(task: tuple) -> TrialResult:
-    """One recovery: (hand name, prepare dir, demo qpos, start qpos, variant) -> result."""
+def _band_name(width_m: float) -> str:
+    return f"band {1e3 * width_m:g} mm, drive-out"
+
+
+def _variant(name: str) -> tuple[dict, float]:
+    """(OptimizeParams overrides, demo map contact distance m) of a variant or band width."""
+    from pipeline.params import ContactParams
+
+    if name in VARIANTS:
+        return VARIANTS[name], ContactParams().demo_distance_m
+    width = next(w for w in BAND_SWEEP_M if _band_name(w) == name)
+    return {"attract_tolerance_m": width, "repulse_distance_m": width}, width
+
+
+def trial(task: tuple) -> TrialResult | None:
+    """One recovery: (hand name, prepare dir, demo qpos, start qpos, variant, hops) -> result,
+    or None where the demonstration touches the object nowhere within the variant's band."""
+    from pipeline.errors import ContactMapError
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
-    from pipeline.params import OptimizeParams
+    from pipeline.params import ContactParams, OptimizeParams
     from pipeline.recovery import demo_contact_map, run_trial
     from pipeline.tasks import ContactPoints, HandGeometry
 
     hand_name, prepare_dir, demo, start, variant, hops = task
-    overrides = VARIANTS[variant]
+    overrides, demo_distance = _variant(variant)
     if (hand_name, variant) not in _CACHE:
         hand = load_hand(hand_name)
         params = dataclasses.replace(OptimizeParams(), **overrides)
         _CACHE[hand_name, variant] = (hand, PreparedObject.load(Path(prepare_dir)), params,
                                       HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[hand_name, variant]
-    contact_map = demo_contact_map(obj, hand, demo)
+    try:
+        contact_map = demo_contact_map(obj, hand, demo,
+                                       dataclasses.replace(ContactParams(), demo_distance_m=demo_distance))
+    except ContactMapError:
+        return None  # no surface point within the band of the demonstrating hand
     optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
     return run_trial(optimizer, hand, demo, start, hops=hops, rng=np.random.default_rng(1))
+
+
+def _band_sweep_verdict(band_rows: list[list]) -> str:
+    """One sentence on the band sweep's best success rate per hand, from its rows."""
+    best: dict[str, tuple[int, str]] = {}
+    for row in band_rows:
+        rate = int(row[5].rstrip(" %"))
+        if row[0] not in best or rate > best[row[0]][0]:
+            best[row[0]] = (rate, row[1])
+    parts = ", ".join(f"{hand} {rate} % ({variant.split(',')[0]})" for hand, (rate, variant) in best.items())
+    return f"Best success per hand: {parts} (goal 90 %)."
 
 
 def main() -> None:
@@ -102,7 +139,6 @@ def main() -> None:
     from pipeline.recovery import perturb, thumb_touching_demos
     from pipeline.sample import sample_grasps
 
-    rows = []
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -122,19 +158,35 @@ def main() -> None:
                     for variant in VARIANTS:
                         tasks.append((hand_name, str(tmp / "prepare"), demo, start, variant, hops))
                         kinds.append((hand_name, kind, variant))
+                    if kind == ISSUE_KIND:
+                        for width in BAND_SWEEP_M:
+                            tasks.append((hand_name, str(tmp / "prepare"), demo, start, _band_name(width), 0))
+                            kinds.append((hand_name, "band sweep", _band_name(width)))
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
-    for hand_name, variant, kind in itertools.product(HANDS, VARIANTS, PERTURBATIONS):
-        r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant)]
+    def row(hand_name: str, variant: str, kind: str, label: str) -> list:
+        mapped = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant)]
+        r = [res for res in mapped if res is not None]
         outcomes = [res.outcome(CRITERION) for res in r]
-        rows.append([hand_name, variant, kind, len(r),
-                     f"{100 * outcomes.count('recovered') / len(r):.0f} %",
-                     *[outcomes.count(o) for o in OUTCOMES[1:]],
-                     sum(res.start_depth_mm > BOUND_MM for res in r), sum(res.penetration_mm > BOUND_MM for res in r),
-                     float(np.median([res.palm_mm for res in r])), float(np.median([res.angle_deg for res in r])),
-                     float(np.median([res.joint_rms_rad for res in r])),
-                     float(np.median([res.iterations for res in r]))])
+        # A demonstration without a map counts as a failed trial.
+        return [hand_name, variant, label, len(mapped), len(mapped) - len(r),
+                f"{100 * outcomes.count('recovered') / len(mapped):.0f} %",
+                sum(res.palm_mm < CRITERION.palm_mm and res.angle_deg < CRITERION.angle_deg for res in r),
+                sum(res.joint_rms_rad < CRITERION.joint_rms_rad for res in r),
+                *[outcomes.count(o) for o in OUTCOMES[1:]],
+                sum(res.start_depth_mm > BOUND_MM for res in r), sum(res.penetration_mm > BOUND_MM for res in r),
+                float(np.median([res.palm_mm for res in r])), float(np.median([res.angle_deg for res in r])),
+                float(np.median([res.joint_rms_rad for res in r])),
+                float(np.median([res.iterations for res in r]))]
+
+    rows = [row(hand_name, variant, kind, kind)
+            for hand_name, variant, kind in itertools.product(HANDS, VARIANTS, PERTURBATIONS)]
+    band_rows = [row(hand_name, _band_name(width), "band sweep", ISSUE_KIND)
+                 for hand_name, width in itertools.product(HANDS, BAND_SWEEP_M)]
+    header = ["hand", "variant", "start", "trials", "no map", "success", "palm within", "joints within", "stuck",
+              "local min", "other optimum", f"starts > {BOUND_MM:g} mm deep", f"results > {BOUND_MM:g} mm deep",
+              "median palm error mm", "median angle deg", "median joint RMS rad", "median iterations"]
     load = os.getloadavg()
     body = f"""
 Load average at the end (1/5/15 min): {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on 2 cores.
@@ -151,9 +203,20 @@ object, contact points inside hand parts); "drive-out" counts the QP solves of b
 perturbation and optimized again, keeping a lower L ({HOPS} times; the demonstration never
 enters the search). Total {time.perf_counter() - started:.0f} s with {WORKERS} workers.
 
-{markdown_table(["hand", "variant", "start", "trials", "success", "stuck", "local min", "other optimum",
-                 f"starts > {BOUND_MM:g} mm deep", f"results > {BOUND_MM:g} mm deep",
-                 "median palm error mm", "median angle deg", "median joint RMS rad", "median iterations"], rows)}
+*Palm within* counts the results whose palm alone meets the criterion ({CRITERION.palm_mm:g} mm and
+{CRITERION.angle_deg:g} deg), *joints within* those whose joint RMS alone does: a success needs both.
+
+{markdown_table(header, rows)}
+
+## Contact band width, issue-size starts
+
+The same starts and demonstrations as the issue rows above, drive-out on; per row one band
+width w: the demo map's contact distance (`ContactParams.demo_distance_m`), the attraction
+tolerance and the repulsion distance all w. The 5 mm row is the "contact band 5 mm,
+drive-out" variant again; *no map*: the demonstration has no surface point within w of
+the hand (the map has no attractive point), a failed trial. {_band_sweep_verdict(band_rows)}
+
+{markdown_table(header, band_rows)}
 """
     path = write_report("optimize_recovery", "optimize: recovery of a demonstrated grasp", body)
     print(path.read_text())
