@@ -17,16 +17,30 @@ from typing import Any
 import numpy as np
 
 
+def _new_file_mode() -> int:
+    """The mode ``open()`` gives a new file under this process's umask (0o644 under 022)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+_NEW_FILE_MODE = _new_file_mode()
+
+
 @contextmanager
 def atomic_path(path: Path | str, suffix: str | None = None) -> Iterator[Path]:
     """Yields a temporary path beside ``path``; renames it onto ``path`` on success.
 
     The temporary keeps ``path``'s suffix (or ``suffix``) so that libraries that pick a
-    format from the extension (numpy, trimesh, PIL) write the right one.
+    format from the extension (numpy, trimesh, PIL) write the right one, and gets the
+    mode of a plainly written file: ``mkstemp`` makes it owner-only (0o600), which the
+    rename would hand on to every artifact, unreadable to the other users of a shared
+    runs folder or to a web server serving the reports.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
+    os.fchmod(fd, _NEW_FILE_MODE)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
