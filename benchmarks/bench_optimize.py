@@ -134,15 +134,26 @@ def cpu_seconds() -> float:
 
 
 def main() -> None:
+    from pipeline import kernels
+    from pipeline.contact import build_contact_map
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject, prepare_object
-    from pipeline import kernels
-    from pipeline.optimize import GraspOptimizer, grasp_qpos, optimize_grasps, optimize_qpos
-    from pipeline.sdf import portable_sdf
-    from pipeline.contact import build_contact_map
-    from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
+    from pipeline.optimize import (
+        GraspOptimizer,
+        grasp_qpos,
+        optimize_grasps,
+        optimize_qpos,
+    )
+    from pipeline.params import (
+        ContactParams,
+        OptimizeParams,
+        PrepareParams,
+        SampleParams,
+    )
     from pipeline.sample import sample_grasps
+    from pipeline.sdf import portable_sdf
     from pipeline.tasks import ContactPoints, HandGeometry
+    from pipeline.threads import blas_threads, one_blas_thread
 
     hand = load_hand(HAND)
     params = OptimizeParams()
@@ -180,18 +191,26 @@ def main() -> None:
         geometry = HandGeometry.from_hand(hand, params)
         contact = ContactPoints.select(contact_map, params, 0)
         all_qpos = grasp_qpos(hand, D)
+        # numpy's default BLAS threads first, then one thread as every worker and the stage's
+        # in-process path run it: the optimizer's matrices are small (22 columns).
         warm = GraspOptimizer(geometry, contact, obj.sdf, params)
         warm.optimize(all_qpos[0])
+        default_threads = blas_threads()
         start, cpu = time.perf_counter(), cpu_seconds()
-        warm_results = [warm.optimize(q) for q in all_qpos]
-        warm_seconds, warm_cpu = time.perf_counter() - start, cpu_seconds() - cpu
-        rows.append(["mink + daqp, 1 warm optimizer in this process (no start-up)", len(D), warm_seconds,
-                     len(D) / warm_seconds, warm_cpu, len(D) / warm_cpu,
-                     float(np.median([r.residual for r in warm_results])),
-                     float(np.mean([r.residual for r in warm_results])),
-                     float(np.median([r.l_grasp for r in warm_results])),
-                     float(np.mean([r.l_grasp for r in warm_results])),
-                     float(np.mean([r.iterations for r in warm_results])), "", ""])
+        threaded_results = [warm.optimize(q) for q in all_qpos]
+        threaded_seconds, threaded_cpu = time.perf_counter() - start, cpu_seconds() - cpu
+        with one_blas_thread():
+            start, cpu = time.perf_counter(), cpu_seconds()
+            warm_results = [warm.optimize(q) for q in all_qpos]
+            warm_seconds, warm_cpu = time.perf_counter() - start, cpu_seconds() - cpu
+        for label, found, wall, cpu_s in (
+                (f"mink + daqp, 1 warm optimizer in this process, {default_threads} BLAS threads (no start-up)",
+                 threaded_results, threaded_seconds, threaded_cpu),
+                ("the same, 1 BLAS thread (as in every worker)", warm_results, warm_seconds, warm_cpu)):
+            rows.append([label, len(D), wall, len(D) / wall, cpu_s, len(D) / cpu_s,
+                         float(np.median([r.residual for r in found])), float(np.mean([r.residual for r in found])),
+                         float(np.median([r.l_grasp for r in found])), float(np.mean([r.l_grasp for r in found])),
+                         float(np.mean([r.iterations for r in found])), "", ""])
         # The same warm optimizer on the numpy code (numba kernels off): the kernels' share
         # of the speed-up, in this run. Its exact mesh query tests the triangles of the
         # nearest surface samples, the compiled one every triangle (they differ at some
@@ -203,9 +222,10 @@ def main() -> None:
             try:
                 reference = GraspOptimizer(geometry, contact, obj.sdf, params)
                 reference.optimize(all_qpos[0])
-                start_cpu = cpu_seconds()
-                reference_results = [reference.optimize(q) for q in all_qpos]
-                numpy_rate = len(all_qpos) / (cpu_seconds() - start_cpu)
+                with one_blas_thread():
+                    start_cpu = cpu_seconds()
+                    reference_results = [reference.optimize(q) for q in all_qpos]
+                    numpy_rate = len(all_qpos) / (cpu_seconds() - start_cpu)
             finally:
                 kernels.AVAILABLE = True
             numpy_gap = float(np.max(np.abs(np.array([r.residual for r in reference_results])
@@ -258,9 +278,10 @@ def main() -> None:
         for damping in DAMPING_SWEEP:
             swept = dataclasses.replace(params, lm_damping=damping)
             sweeper = GraspOptimizer(geometry, contact, obj.sdf, swept)
-            start_cpu = cpu_seconds()
-            swept_runs = [sweeper.optimize(q) for q in all_qpos]
-            swept_cpu = cpu_seconds() - start_cpu
+            with one_blas_thread():
+                start_cpu = cpu_seconds()
+                swept_runs = [sweeper.optimize(q) for q in all_qpos]
+                swept_cpu = cpu_seconds() - start_cpu
             values = np.array([r.residual for r in swept_runs])
             damping_rows.append([damping, len(all_qpos) / swept_cpu, float(np.median(values)), float(values.mean()),
                                  float(np.median([r.iterations for r in swept_runs])),
@@ -285,14 +306,19 @@ cores for Allegro.
                  "median L", "mean L", "median L_grasp", "mean L_grasp",
                  "mean iterations (scipy: evaluations)", "L_grasp decreased", "max penetration mm"], rows)}
 
+- BLAS threads: with numpy's default {default_threads} the warm optimizer used
+  {threaded_cpu / threaded_seconds:.2f} CPU-seconds per second and ran at {threaded_seconds / warm_seconds:.2f}x
+  the wall time of one thread ({threaded_cpu / warm_cpu:.2f}x its CPU time). The rates per
+  CPU-second below are one thread's.
 - Compiled kernels (numba, `pipeline/kernels.py`): {"on" if kernels.AVAILABLE else "OFF (numba missing)"}.
-  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run; largest difference of a grasp's final L {numpy_gap:.1e} (the numpy path's exact mesh query misses the nearest triangle at some points, by up to 0.6 mm (prepare.md), which moves some LM paths; the medians are in the table)."}
+  {"" if numpy_rate is None else f"The warm optimizer runs {len(D) / warm_cpu / numpy_rate:.2f}x the numpy code's rate in this run (both one BLAS thread); largest difference of a grasp's final L {numpy_gap:.1e} (the numpy path's exact mesh query misses the nearest triangle at some points, by up to 0.6 mm (prepare.md), which moves some LM paths; the medians are in the table)."}
   A fresh process (imports and optimizer {cached[0]:.2f} s): first grasp {cold[1]:.2f} s with an
   empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
   with the cache filled; a second grasp {cached[2]:.3f} s.
 
 - Start-up of 2 spawned workers (imports, optimizer, exact mesh query): {startup:.2f} s.
-  Estimate for a 2048-grasp D on 2 cores, each at the warm optimizer's rate per CPU-second:
+  Estimate for a 2048-grasp D on 2 cores, each at the warm optimizer's rate per CPU-second
+  with one BLAS thread (as the workers run):
   {startup:.1f} + 2048 / (2 x {len(D) / warm_cpu:.1f}) = {estimate:.0f} s, {2048 / estimate:.0f} grasps/s
   (goal: 50 grasps/s).
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}

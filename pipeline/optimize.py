@@ -71,7 +71,7 @@ from pipeline.tasks import (
     SurfaceInsideTask,
     ThumbContactTask,
 )
-from pipeline.threads import use_one_blas_thread
+from pipeline.threads import one_blas_thread, use_one_blas_thread
 
 log = logging.getLogger("contactgrasp.optimize")
 
@@ -441,7 +441,9 @@ def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sd
     chunks = [qpos[i:i + chunk] for i in range(0, len(qpos), chunk)]
     if workers <= 1 or len(chunks) <= 1:
         optimizer = GraspOptimizer(hand_geometry, contact, object_sdf, params)
-        return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
+        # As in a worker: more BLAS threads only spin on the optimizer's 22-column matrices.
+        with one_blas_thread():
+            return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
     payload = pickle.dumps((hand_geometry, contact, portable_sdf(object_sdf), params))
     context = multiprocessing.get_context("spawn")
     results: list[GraspResult] = []

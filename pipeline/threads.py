@@ -5,7 +5,9 @@ CPU-bound process per core (optimize and sample workers, batch jobs, Ray tasks) 
 threads fight over the cores and spin while they wait: on 2 cores, cell_phone x allegro
 (400 grasps of its D, 2 optimize workers) ran at 5.9 grasps/s with the default threads and
 at 34.5 grasps/s with one thread per worker, while one process alone runs as fast with
-either (25.7 and 26.2 grasps/s): the optimizer's matrices are small (22 columns).
+either (25.7 and 26.2 grasps/s): the optimizer's matrices are small (22 columns). That one
+process still burned 1.5 CPU-seconds per second with numpy's two threads (``optimize.md``),
+so the stage's in-process path runs one thread too.
 """
 
 from __future__ import annotations

@@ -68,3 +68,28 @@ def test_the_sampling_process_beside_its_workers_runs_one_thread_and_gets_its_ow
     with one_blas_thread():
         assert blas_threads() == 1
     assert blas_threads() == before
+
+
+def test_optimizing_in_this_process_runs_one_blas_thread_and_gives_the_threads_back(bottle, monkeypatch):
+    before = blas_threads()
+    if before == 1:
+        pytest.skip("numpy runs one BLAS thread on this machine already: nothing to limit")
+    hand, params = load_hand("allegro"), OptimizeParams()
+    points = bottle.mesh.vertices[:64]
+    contact_map = SimpleNamespace(points=points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)),
+                                  labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
+    seen = []
+
+    class Recording(optimize_module.GraspOptimizer):
+        def optimize(self, qpos):
+            seen.append(blas_threads())
+            return super().optimize(qpos)
+
+    monkeypatch.setattr(optimize_module, "GraspOptimizer", Recording)
+    qpos = hand.qpos(np.array([[0.0, 0.0, 0.25], [0.02, 0.0, 0.25]]), np.array([1.0, 0.0, 0.0, 0.0]),
+                     np.zeros(len(hand.joint_names)))
+    results = optimize_module.optimize_qpos(HandGeometry.from_hand(hand, params),
+                                            ContactPoints.select(contact_map, params, 0), bottle.sdf, qpos,
+                                            params, workers=1)
+    assert len(results) == 2 and seen and set(seen) == {1}
+    assert blas_threads() == before
