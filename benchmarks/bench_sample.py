@@ -53,6 +53,10 @@ def _configs(sampler: GraspSampler, obj, rng, count):
 def energy_rates(obj, hand) -> dict[str, float]:
     sampler = GraspSampler(obj, hand, SampleParams())
     centre, frame, values = _configs(sampler, obj, np.random.default_rng(0), CONFIGS)
+    # Untimed first pass: the object's exact mesh query builds its hierarchy (and loads its
+    # compiled kernels) on first use, 0.7 s on the bottle, which the first hand measured
+    # used to pay inside its timing (allegro's batched rate read 1.02x the baseline).
+    sampler.contact_energy(*sampler.configure(centre, frame, values))
     start = time.perf_counter()
     xpos, xmat = sampler.configure(centre, frame, values)
     batched = sampler.contact_energy(xpos, xmat)
