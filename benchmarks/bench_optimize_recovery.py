@@ -69,8 +69,8 @@ PERTURBATIONS = {
     "joints only: 0.1 rad": (ISSUE.scaled(0.0, 0.0, 1.0), 0),
     "from the demo": (ISSUE.scaled(0.0, 0.0, 0.0), 0),
 }
-ISSUE_KIND = next(iter(PERTURBATIONS))
 """Start sizes: (perturbation, basin hops after the first optimization)."""
+ISSUE_KIND = next(iter(PERTURBATIONS))
 CRITERION = RecoveryCriterion()
 BOUND_MM = 2.0
 """The stage's penetration bound (OptimizeParams.max_penetration_m), millimetres."""
@@ -165,6 +165,7 @@ def main() -> None:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
+
     def row(hand_name: str, variant: str, kind: str, label: str) -> list:
         mapped = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant)]
         r = [res for res in mapped if res is not None]

@@ -34,6 +34,13 @@ def bottle(tmp_path_factory) -> PreparedObject:
     return PreparedObject.load(out)
 
 
+def attractive_vertices(obj: PreparedObject) -> SimpleNamespace:
+    """A small contact map: 64 mesh vertices, all attractive."""
+    points = obj.mesh.vertices[:64]
+    return SimpleNamespace(points=points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)),
+                           labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
+
+
 def threads_in_a_worker(initializer, *initargs) -> int:
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=initializer,
                              initargs=initargs) as pool:
@@ -42,9 +49,7 @@ def threads_in_a_worker(initializer, *initargs) -> int:
 
 def test_optimize_workers_run_one_blas_thread(bottle):
     hand, params = load_hand("allegro"), OptimizeParams()
-    points = bottle.mesh.vertices[:64]
-    contact_map = SimpleNamespace(points=points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)),
-                                  labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
+    contact_map = attractive_vertices(bottle)
     payload = pickle.dumps((HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
                             portable_sdf(bottle.sdf), params))
     assert threads_in_a_worker(optimize_module._init_worker, payload) == 1
@@ -75,9 +80,7 @@ def test_optimizing_in_this_process_runs_one_blas_thread_and_gives_the_threads_b
     if before == 1:
         pytest.skip("numpy runs one BLAS thread on this machine already: nothing to limit")
     hand, params = load_hand("allegro"), OptimizeParams()
-    points = bottle.mesh.vertices[:64]
-    contact_map = SimpleNamespace(points=points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)),
-                                  labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
+    contact_map = attractive_vertices(bottle)
     seen = []
 
     class Recording(optimize_module.GraspOptimizer):
