@@ -17,7 +17,10 @@ optimizer) on the same starts; "drive-out" is the stage's default
 of the object, then optimized as before); the other variants switch that phase off. The table also counts the starts deeper than the stage's 2 mm bound and the results
 still deeper than it. Each failure is classed as stuck (never left the start), a local minimum (L
 above ten times L at the demonstration) or another optimum (L as low as the
-demonstration's, elsewhere). Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
+demonstration's, elsewhere). A last table repeats the issue-size starts of the 5 mm band,
+drive-out variant on other demonstrations: the 50 grasps of D whose demo maps attract the most links
+(``pipeline.recovery.contact_rich_demos``), to see whether more contact pins the pose down.
+Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
 """
 
 from __future__ import annotations
@@ -46,10 +49,11 @@ WORKERS = 2
 # attraction is satisfied within 5 mm and repulsion keeps parts 5 mm off.
 BAND = {"attract_tolerance_m": 0.005, "repulse_distance_m": 0.005}
 NO_DRIVE_OUT = {"drive_out_penetrating_start": False}
+BAND_VARIANT = "contact band 5 mm, drive-out"
 VARIANTS = {
     "paper (tolerance 0)": NO_DRIVE_OUT,
     "contact band 5 mm (d_r 5 mm)": BAND | NO_DRIVE_OUT,
-    "contact band 5 mm, drive-out": BAND,
+    BAND_VARIANT: BAND,
 }
 """Variants run on the same trials: OptimizeParams overrides (the stage default drives a
 penetrating start out of the object first; the first two variants are the optimizer
@@ -71,6 +75,7 @@ PERTURBATIONS = {
 }
 """Start sizes: (perturbation, basin hops after the first optimization)."""
 ISSUE_KIND = next(iter(PERTURBATIONS))
+RICH_KIND = "issue-size, demos touching the most links"
 CRITERION = RecoveryCriterion()
 BOUND_MM = 2.0
 """The stage's penetration bound (OptimizeParams.max_penetration_m), millimetres."""
@@ -136,7 +141,7 @@ def main() -> None:
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import grasp_qpos
     from pipeline.params import PrepareParams, SampleParams
-    from pipeline.recovery import perturb, thumb_touching_demos
+    from pipeline.recovery import contact_rich_demos, links_touching, perturb, thumb_touching_demos
     from pipeline.sample import sample_grasps
 
     started = time.perf_counter()
@@ -144,12 +149,18 @@ def main() -> None:
         tmp = Path(tmp)
         prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
         obj = PreparedObject.load(tmp / "prepare")
-        tasks, kinds = [], []
+        tasks, kinds, links = [], [], {}
         for hand_name in HANDS:
             hand = load_hand(hand_name)
             sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_rounds=1)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
             demos = thumb_touching_demos(obj, hand, grasp_qpos(hand, D), TRIALS)
+            rich, rich_links = contact_rich_demos(obj, hand, grasp_qpos(hand, D), TRIALS)
+            links[hand_name] = (links_touching(obj, hand, demos), rich_links)
+            rng = np.random.default_rng(0)
+            for demo in rich:
+                tasks.append((hand_name, str(tmp / "prepare"), demo, perturb(hand, demo, rng, ISSUE), BAND_VARIANT, 0))
+                kinds.append((hand_name, RICH_KIND, BAND_VARIANT))
             for kind, (perturbation, hops) in PERTURBATIONS.items():
                 rng = np.random.default_rng(0)
                 count = TRUTH_STARTS if kind == "from the demo" else len(demos)
@@ -185,6 +196,10 @@ def main() -> None:
             for hand_name, variant, kind in itertools.product(HANDS, VARIANTS, PERTURBATIONS)]
     band_rows = [row(hand_name, _band_name(width), "band sweep", ISSUE_KIND)
                  for hand_name, width in itertools.product(HANDS, BAND_SWEEP_M)]
+    rich_rows = [row(hand_name, BAND_VARIANT, RICH_KIND, RICH_KIND) for hand_name in HANDS]
+    link_rows = [[hand_name, f"{np.mean(thumb):.1f} ({thumb.min()}-{thumb.max()})",
+                  f"{np.mean(rich):.1f} ({rich.min()}-{rich.max()})"]
+                 for hand_name, (thumb, rich) in links.items()]
     header = ["hand", "variant", "start", "trials", "no map", "success", "palm within", "joints within", "stuck",
               "local min", "other optimum", f"starts > {BOUND_MM:g} mm deep", f"results > {BOUND_MM:g} mm deep",
               "median palm error mm", "median angle deg", "median joint RMS rad", "median iterations"]
@@ -218,6 +233,20 @@ drive-out" variant again; *no map*: the demonstration has no surface point withi
 the hand (the map has no attractive point), a failed trial. {_band_sweep_verdict(band_rows)}
 
 {markdown_table(header, band_rows)}
+
+## Demonstrations that touch with more links
+
+Links a demonstration touches: the distinct hand bodies nearest to its demo map's
+attractive points (`pipeline.recovery.links_touching`), mean (range) over the
+{TRIALS} demonstrations of each set:
+
+{markdown_table(["hand", "thumb-nearest demos (the rows above)", "demos touching the most links"], link_rows)}
+
+The variant {BAND_VARIANT} from issue-size starts (drawn as above, seed 0) around
+the demonstrations touching the most links; compare its success with the
+"{BAND_VARIANT}" / "{ISSUE_KIND}" rows of the first table:
+
+{markdown_table(header, rich_rows)}
 """
     path = write_report("optimize_recovery", "optimize: recovery of a demonstrated grasp", body)
     print(path.read_text())

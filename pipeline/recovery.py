@@ -27,7 +27,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from pipeline.contact import build_contact_map
+from pipeline.contact import build_contact_map, sample_surface
+from pipeline.geometry import nearest_part, update_kinematics
 from pipeline.grasps import pose_distance, write_grasp_json
 from pipeline.params import ContactParams
 
@@ -159,6 +160,32 @@ def thumb_touching_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> n
         thumb[i] = data.site_xpos[hand.thumb_site_id]
     order = np.argsort(np.abs(obj.sdf.signed_distance(thumb)), kind="stable")
     return np.asarray(qpos)[order[:count]]
+
+
+def links_touching(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParams = ContactParams(),
+                   seed: int = 0) -> np.ndarray:
+    """How many hand links each configuration of ``qpos`` (M, nq) would get attractive points
+    from in its own ``contact --demo`` map, (M,): the distinct bodies nearest to the surface
+    points (the map's ``n_points`` samples, drawn with ``seed``) that lie within
+    ``demo_distance_m`` of the hand's collision geoms."""
+    points, _ = sample_surface(obj.mesh, params.n_points, seed)
+    model, geoms = hand.model, np.asarray(hand.collision_geom_ids)
+    data = mujoco.MjData(model)
+    counts = np.zeros(len(qpos), dtype=int)
+    for i, q in enumerate(qpos):
+        data.qpos[:] = q
+        update_kinematics(model, data)
+        dist, column = nearest_part(model, data, geoms, points)[:2]
+        counts[i] = len(np.unique(model.geom_bodyid[geoms[column[dist <= params.demo_distance_m]]]))
+    return counts
+
+
+def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` configurations of ``qpos`` (M, nq) whose demo maps touch the most links
+    (:func:`links_touching`; ties in ``qpos`` order), (count, nq), with their link counts (count,)."""
+    links = links_touching(obj, hand, qpos)
+    order = np.argsort(-links, kind="stable")[:count]
+    return np.asarray(qpos)[order], links[order]
 
 
 def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,

@@ -18,7 +18,9 @@ from pipeline.optimize import GraspOptimizer, grasp_qpos
 from pipeline.params import OptimizeParams, PrepareParams, SampleParams
 from pipeline.recovery import (
     Perturbation,
+    contact_rich_demos,
     demo_contact_map,
+    links_touching,
     perturb,
     pose_error,
     thumb_touching_demos,
@@ -145,3 +147,26 @@ def test_start_within_the_bound_is_optimized_as_the_stage_does(mug, barrett_demo
         assert got.residual == expected.residual and got.iterations == expected.iterations
         compared += 1
     assert compared >= 3
+
+
+def test_links_touching_counts_the_links_of_the_demo_maps_attractive_points(mug, barrett_demos):
+    """links_touching gives the number of links that the real ``contact --demo`` map (through
+    its grasp JSON) attracts, demo by demo; contact_rich_demos picks the largest counts, and a
+    hand moved 10 cm off the object touches none."""
+    hand, demos = barrett_demos
+    geometry = HandGeometry.from_hand(hand, BAND)
+    counts = links_touching(mug, hand, demos)
+    for demo, count in zip(demos, counts):
+        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
+        optimizer = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+        optimizer.evaluate(demo)
+        state = optimizer.contact_task.state(optimizer.configuration)
+        attracted = np.take(contact.attractive, state["index"])
+        bodies = np.unique(geometry.geom_body[state["column"][attracted]])
+        assert count == len(bodies) >= 1
+    rich, rich_counts = contact_rich_demos(mug, hand, demos, 3)
+    assert np.array_equal(rich_counts, np.sort(counts)[::-1][:3])
+    assert np.array_equal(links_touching(mug, hand, rich), rich_counts)
+    away = demos[:1].copy()
+    away[0, hand.palm_qpos_adr + 2] += 0.1 + np.ptp(mug.mesh.bounds[:, 2])
+    assert links_touching(mug, hand, away)[0] == 0
