@@ -141,7 +141,12 @@ def main() -> None:
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import grasp_qpos
     from pipeline.params import PrepareParams, SampleParams
-    from pipeline.recovery import contact_rich_demos, links_touching, perturb, thumb_touching_demos
+    from pipeline.recovery import (
+        contact_rich_demos,
+        links_touching,
+        perturb,
+        thumb_touching_demos,
+    )
     from pipeline.sample import sample_grasps
 
     started = time.perf_counter()
