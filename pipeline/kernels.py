@@ -155,21 +155,37 @@ def _grown_int(array, count, capacity):
 
 
 @_compile
+def _segment_distance(px, py, pz, centre, direction, seg_half, j):
+    """Distance of point p to part j's inner segment (centre (G, 3), unit axis (G, 3),
+    half length (G,))."""
+    dx, dy, dz = px - centre[j, 0], py - centre[j, 1], pz - centre[j, 2]
+    t = dx * direction[j, 0] + dy * direction[j, 1] + dz * direction[j, 2]
+    t = min(max(t, -seg_half[j]), seg_half[j])
+    ex, ey, ez = dx - t * direction[j, 0], dy - t * direction[j, 1], dz - t * direction[j, 2]
+    return np.sqrt(ex * ex + ey * ey + ez * ez)
+
+
+@_compile
 def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_half, seg_radius,
-                    group, points, reach, margin):
+                    cluster_of_point, cluster_centre, cluster_radius, cluster_reach, points, reach, margin):
     """The (point, part) pairs of ``tasks.ContactTask._refresh_candidates``, point-major.
 
-    For every point: inner-segment distances to all G parts give bounds
+    For every point: inner-segment distances to the G parts give bounds
     ``seg - radius <= SDF <= seg``; parts whose lower bound exceeds
     ``min(min seg + 2 margin, reach + margin)`` are dropped, the rest get exact
     distances, and a pair is kept if its distance is at most
     ``min(best + 2 margin, reach + margin)`` (best: the point's least exact distance).
 
-    Parts come in groups (``group``, (G,) ids 0..K-1, e.g. fingers): a sphere about each
-    group holds the capsules of its segment bounds, so a point farther than
-    ``reach + margin`` from a group's sphere has every lower bound of that group above
-    ``reach + margin`` and skips its segments. That changes nothing: those parts would be
-    dropped, and the bound above is then ``reach + margin`` whatever their segments.
+    The points come in clusters (``cluster_of_point`` (N,), each cluster a ball of
+    ``cluster_centre`` (C, 3) and ``cluster_radius`` (C,) holding its points, whose largest
+    reach is ``cluster_reach`` (C,)). The segment distance moves by at most r within a
+    ball of radius r, so a part whose bound from the cluster's centre,
+    ``seg_c - r - radius``, exceeds ``min(min_k (seg_ck + r) + 2 margin, reach_c + margin)``
+    exceeds every member's drop threshold: it is left out of the cluster's list and its
+    members measure only the parts on the list. That changes nothing: the kept pairs are
+    those within ``min(best + 2 margin, reach + margin)`` of exact distance, whichever
+    parts the bounds let through, and a point's best part is always let through where
+    it is within reach.
 
     Returns:
         point (K,), column (K,) index into geom_ids, values (K, 4) distance + gradient.
@@ -181,7 +197,6 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
     point_out = np.empty(capacity, dtype=np.int64)
     column_out = np.empty(capacity, dtype=np.int64)
     values = np.empty((capacity, 4))
-    seg = np.empty(g)
     centre = np.empty((g, 3))
     direction = np.empty((g, 3))
     for j in range(g):
@@ -190,59 +205,46 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
         for k in range(3):
             centre[j, k] = geom_xpos[geom, k]
             direction[j, k] = geom_xmat[geom, 3 * k + a]  # column a of R: the segment's axis
-    n_groups = group.max() + 1 if g else 0
-    group_centre = np.zeros((n_groups, 3))
-    group_radius = np.zeros(n_groups)
-    members = np.zeros(n_groups)
-    for j in range(g):
-        members[group[j]] += 1.0
-        for k in range(3):
-            group_centre[group[j], k] += centre[j, k]
-    for q in range(n_groups):
-        for k in range(3):
-            group_centre[q, k] /= max(members[q], 1.0)
-    for j in range(g):
-        q = group[j]
-        off = np.sqrt((centre[j, 0] - group_centre[q, 0]) ** 2 + (centre[j, 1] - group_centre[q, 1]) ** 2
-                      + (centre[j, 2] - group_centre[q, 2]) ** 2)
-        group_radius[q] = max(group_radius[q], off + seg_half[j] + seg_radius[j])
-    near_group = np.empty(n_groups, dtype=np.bool_)
+    seg = np.empty(g)
+    n_clusters = len(cluster_centre)
+    listed = np.empty((n_clusters, g), dtype=np.int64)  # each cluster's parts, ascending
+    n_listed = np.zeros(n_clusters, dtype=np.int64)
+    for c in range(n_clusters):
+        r = cluster_radius[c]
+        least = np.inf
+        for j in range(g):
+            seg[j] = _segment_distance(cluster_centre[c, 0], cluster_centre[c, 1], cluster_centre[c, 2],
+                                       centre, direction, seg_half, j)
+            least = min(least, seg[j] + r)
+        limit = min(least + 2.0 * margin, cluster_reach[c] + margin)
+        for j in range(g):
+            if seg[j] - r - seg_radius[j] <= limit:
+                listed[c, n_listed[c]] = j
+                n_listed[c] += 1
     first_values = np.empty((1, 4))
     count = 0
     for i in range(n):
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        far = reach[i] + margin
-        any_near = False
-        for q in range(n_groups):
-            gap = np.sqrt((px - group_centre[q, 0]) ** 2 + (py - group_centre[q, 1]) ** 2
-                          + (pz - group_centre[q, 2]) ** 2) - group_radius[q]
-            near_group[q] = gap <= far
-            any_near = any_near or near_group[q]
-        if not any_near:
+        c = cluster_of_point[i]
+        parts = n_listed[c]
+        if parts == 0:
             continue
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         upper = np.inf
-        for j in range(g):
-            if not near_group[group[j]]:
-                seg[j] = np.inf
-                continue
-            dx, dy, dz = px - centre[j, 0], py - centre[j, 1], pz - centre[j, 2]
-            t = dx * direction[j, 0] + dy * direction[j, 1] + dz * direction[j, 2]
-            t = min(max(t, -seg_half[j]), seg_half[j])
-            ex, ey, ez = dx - t * direction[j, 0], dy - t * direction[j, 1], dz - t * direction[j, 2]
-            seg[j] = np.sqrt(ex * ex + ey * ey + ez * ez)
-            upper = min(upper, seg[j])
+        for q in range(parts):  # seg[q]: the q-th listed part
+            seg[q] = _segment_distance(px, py, pz, centre, direction, seg_half, listed[c, q])
+            upper = min(upper, seg[q])
         bound = min(upper + 2.0 * margin, reach[i] + margin)
         # The part of least segment distance first: its exact distance bounds the point's
         # best, so parts whose lower bound exceeds best + 2 margin (never kept) are skipped
         # without their exact distance. The kept pairs and their order do not change.
-        nearest_j = -1
-        for j in range(g):
-            if seg[j] == upper and seg[j] - seg_radius[j] <= bound:
-                nearest_j = j
+        nearest_q = -1
+        for q in range(parts):
+            if seg[q] == upper and seg[q] - seg_radius[listed[c, q]] <= bound:
+                nearest_q = q
                 break
-        if nearest_j >= 0:
-            pair_world(geom_xpos, geom_xmat, geom_ids[nearest_j], types[nearest_j], sizes[nearest_j],
-                       px, py, pz, first_values, 0)
+        if nearest_q >= 0:
+            j = listed[c, nearest_q]
+            pair_world(geom_xpos, geom_xmat, geom_ids[j], types[j], sizes[j], px, py, pz, first_values, 0)
             bound = min(bound, first_values[0, 0] + 2.0 * margin)
         if count + g > capacity:
             capacity = 2 * capacity + g
@@ -253,11 +255,12 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
             values = grown
         first = count
         best = np.inf
-        for j in range(g):
-            if j == nearest_j:
+        for q in range(parts):
+            j = listed[c, q]
+            if q == nearest_q:
                 for k in range(4):
                     values[count, k] = first_values[0, k]
-            elif seg[j] - seg_radius[j] <= bound:
+            elif seg[q] - seg_radius[j] <= bound:
                 pair_world(geom_xpos, geom_xmat, geom_ids[j], types[j], sizes[j], px, py, pz,
                            values, count)
             else:

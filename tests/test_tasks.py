@@ -360,6 +360,31 @@ def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_compiled_candidate_refresh_keeps_the_numpy_pairs(hand_name, monkeypatch):
+    """The compiled refresh, which culls parts per cluster of contact points, keeps the same
+    (point, part) pairs in the same order as the numpy refresh, which bounds every pair,
+    with its distances and gradients to rounding: hands near, touching and 3 cm off the
+    sphere, contact points of both labels (their own reaches)."""
+    hand = load_hand(hand_name)
+    params = OptimizeParams()
+    contact = ContactPoints.select(sphere_contact_map(2048, np.random.default_rng(2)), params, 0)
+    kept = 0
+    for seed, gap in enumerate((-0.004, 0.0, 0.004, 0.012, 0.03)):
+        _, geometry, kinematics, configuration, _, _ = setup(hand, params, gap, seed)
+        task = ContactTask(geometry, kinematics, contact, params)
+        compiled, compiled_values = task._refresh_candidates(configuration.data)
+        with monkeypatch.context() as patch:
+            patch.setattr(kernels, "AVAILABLE", False)
+            reference, reference_values = task._refresh_candidates(configuration.data)
+        np.testing.assert_array_equal(compiled.point, reference.point)
+        np.testing.assert_array_equal(compiled.column, reference.column)
+        np.testing.assert_allclose(compiled_values, reference_values, rtol=0, atol=1e-12)
+        kept += len(reference.point)
+    assert kept > 1000
+
+
 def test_thumb_query_shared_with_the_penetration_task_gives_the_same_state(grid_sphere):
     """The thumb term rides on the penetration task's object query when they share the
     kinematics; its residual and Jacobian equal those of a thumb task on its own."""
