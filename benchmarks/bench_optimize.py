@@ -10,7 +10,9 @@ differences), final residuals compared grasp by grasp. Also reported: L_grasp de
 vs the unoptimized input, penetration, iterations, CPU seconds (the machine is shared:
 grasps per CPU-second move less with the load than grasps per second), the steady rate
 of one warm optimizer (no process start-up) and the start-up cost of two workers, from
-which the time of a 2048-grasp D on 2 cores is estimated. Run as
+which the time of a 2048-grasp D on 2 cores is estimated; then that time measured: a
+full-size D of the same object and hand optimized on 2 workers for each of the object's
+intents. Run as
 ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
@@ -34,6 +36,9 @@ OBJECT = "mug"
 HAND = "allegro"
 APPROACH_POINTS = 6
 """Sampler seeds of this benchmark's D: 6 points x 4 rolls x 4 distances x 2 kept."""
+FULL_SIZE_INTENTS = ("use", "handoff")
+"""Intents whose maps optimize a full-size D (the stage's default sampler size, >= 2048
+grasps) on 2 workers: the goal measured directly, not estimated."""
 DAMPING_SWEEP = (25.0, 3.0, 1.0, 0.3)
 """Initial LM damping values compared on the same D (25: the authors', the default)."""
 BASELINE_GRASPS = 6
@@ -291,6 +296,23 @@ def main() -> None:
         rows.append([f"mink + daqp, same {len(qpos)} grasps, 1 process", len(qpos), ours_seconds,
                      len(qpos) / ours_seconds, "", "", "", "", "", "", "", "", ""])
 
+        # The goal itself: a full-size D (the sampler's defaults), every grasp optimized by the
+        # stage's function on 2 workers, start-up included.
+        full_D = sample_grasps(obj, hand, tmp / "sample_full", SampleParams(), seed=0, workers=2)
+        full_rows = []
+        for intent in FULL_SIZE_INTENTS:
+            intent_map = build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
+                                           spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+            start, cpu = time.perf_counter(), cpu_seconds()
+            full = optimize_grasps(obj, intent_map, full_D, hand, tmp / f"opt_full_{intent}", params, seed=0,
+                                   workers=2)
+            seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
+            full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
+            full_rows.append([intent, len(full_D), seconds, len(full_D) / seconds, cpu,
+                              float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
+                              f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
+                              "met" if len(full_D) / seconds >= 50 else "not met"])
+
     decreased = runs[2].scores["l_grasp"] < runs[2].scores["l_grasp_initial"]
     estimate = startup + 2048 / (2 * len(D) / warm_cpu)
     load = os.getloadavg()
@@ -321,6 +343,14 @@ cores for Allegro.
   with one BLAS thread (as the workers run):
   {startup:.1f} + 2048 / (2 x {len(D) / warm_cpu:.1f}) = {estimate:.0f} s, {2048 / estimate:.0f} grasps/s
   (goal: 50 grasps/s).
+- Measured at full size in this run: the sampler's default D of the same object and hand
+  ({len(full_D)} grasps), every grasp optimized by the stage's `optimize_grasps` on 2 workers
+  (start-up included), one contact map per intent:
+
+{markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",
+                 "mean iterations", "L_grasp decreased", "max penetration mm", "goal >= 50 grasps/s"],
+                full_rows)}
+
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).
 - L_grasp (paper: contact terms only) decreased on {100 * decreased.mean():.1f} % of D (goal >= 95 %).
