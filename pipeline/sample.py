@@ -164,6 +164,19 @@ class HandKinematics:
         # (K, K @ K) of each joint axis: the parts of its rotations that do not depend on the angle.
         self.cross = [[(k, k @ k) for k in (_axis_angle_cross(axis) for _, _, axis, _ in body)]
                       for body in self.joints]
+        # The same tables flat, body after body, for the compiled pass.
+        flat = [joint for body in self.joints for joint in body]
+        crosses = [pair for body in self.cross for pair in body]
+        self._compiled_tables = (
+            np.asarray(self.parent, dtype=np.int64), np.ascontiguousarray(self.offset_pos, dtype=float),
+            np.ascontiguousarray(self.offset_mat, dtype=float),
+            np.concatenate([[0], np.cumsum([len(body) for body in self.joints])]).astype(np.int64),
+            np.array([j[0] for j in flat], dtype=np.int64),
+            np.array([j[1] == mujoco.mjtJoint.mjJNT_HINGE for j in flat], dtype=np.bool_),
+            np.array([j[2] for j in flat], dtype=float).reshape(-1, 3),
+            np.array([j[3] for j in flat], dtype=float).reshape(-1, 3),
+            np.array([k for k, _ in crosses], dtype=float).reshape(-1, 3, 3),
+            np.array([k2 for _, k2 in crosses], dtype=float).reshape(-1, 3, 3))
 
     def forward(self, palm_pos: np.ndarray, palm_mat: np.ndarray,
                 joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -177,6 +190,12 @@ class HandKinematics:
         Returns:
             xpos (B, nb, 3) and xmat (B, nb, 3, 3) of the subtree bodies (order ``body_ids``).
         """
+        if sample_kernels.AVAILABLE:
+            # The same arithmetic in one compiled pass (15 % of the stage's time in numpy
+            # for the 20-joint human hand: thousands of (B, 3, 3) products per call).
+            return sample_kernels.forward_kinematics(
+                np.ascontiguousarray(palm_pos, dtype=float), np.ascontiguousarray(palm_mat, dtype=float),
+                np.ascontiguousarray(joints, dtype=float), *self._compiled_tables)
         batch = len(palm_pos)
         xpos = np.empty((batch, len(self.body_ids), 3))
         xmat = np.empty((batch, len(self.body_ids), 3, 3))

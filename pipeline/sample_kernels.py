@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "grid_distance"]
+__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance"]
 
 
 @_compile
@@ -58,3 +58,71 @@ def grid_distance(values, coords):
                     total += values[ix + a, iy + b, iz + c] * wx * wy * wz
         dist[i] = total
     return dist, edge
+
+
+@_compile
+def forward_kinematics(palm_pos, palm_mat, joints, parent, offset_pos, offset_mat, joint_start, joint_column,
+                       joint_is_hinge, joint_axis, joint_anchor, joint_cross, joint_cross2):
+    """``HandKinematics.forward`` in one compiled pass: body poses of B configurations.
+
+    Args:
+        palm_pos (B, 3), palm_mat (B, 3, 3), joints (B, J): palm poses and joint values.
+        parent (nb,): index of each body's parent (-1 for the palm, body 0).
+        offset_pos (nb, 3), offset_mat (nb, 3, 3): each body's fixed pose in its parent.
+        joint_start (nb + 1,): body i's joints are rows joint_start[i]:joint_start[i + 1] of
+            joint_column (K,) (column in ``joints``), joint_is_hinge (K,) (else slide),
+            joint_axis (K, 3), joint_anchor (K, 3), joint_cross and joint_cross2 (K, 3, 3)
+            (the axis' cross-product matrix K and K @ K).
+
+    Returns:
+        xpos (B, nb, 3), xmat (B, nb, 3, 3).
+    """
+    batch, nb = palm_pos.shape[0], parent.shape[0]
+    xpos = np.empty((batch, nb, 3))
+    xmat = np.empty((batch, nb, 3, 3))
+    mat = np.empty((3, 3))
+    rot = np.empty((3, 3))
+    turned = np.empty((3, 3))
+    pos = np.empty(3)
+    for b in range(batch):
+        for r in range(3):
+            xpos[b, 0, r] = palm_pos[b, r]
+            for c in range(3):
+                xmat[b, 0, r, c] = palm_mat[b, r, c]
+        for i in range(1, nb):
+            p = parent[i]
+            for r in range(3):
+                pos[r] = xpos[b, p, r] + (xmat[b, p, r, 0] * offset_pos[i, 0] + xmat[b, p, r, 1] * offset_pos[i, 1]
+                                          + xmat[b, p, r, 2] * offset_pos[i, 2])
+                for c in range(3):
+                    mat[r, c] = (xmat[b, p, r, 0] * offset_mat[i, 0, c] + xmat[b, p, r, 1] * offset_mat[i, 1, c]
+                                 + xmat[b, p, r, 2] * offset_mat[i, 2, c])
+            for k in range(joint_start[i], joint_start[i + 1]):
+                q = joints[b, joint_column[k]]
+                if joint_is_hinge[k]:
+                    # Rodrigues: R = I + sin q K + (1 - cos q) K^2, about the axis through the anchor.
+                    s, v = math.sin(q), 1.0 - math.cos(q)
+                    for r in range(3):
+                        for c in range(3):
+                            rot[r, c] = (1.0 if r == c else 0.0) + s * joint_cross[k, r, c] + v * joint_cross2[k, r, c]
+                    a0, a1, a2 = joint_anchor[k, 0], joint_anchor[k, 1], joint_anchor[k, 2]
+                    d0 = a0 - (rot[0, 0] * a0 + rot[0, 1] * a1 + rot[0, 2] * a2)
+                    d1 = a1 - (rot[1, 0] * a0 + rot[1, 1] * a1 + rot[1, 2] * a2)
+                    d2 = a2 - (rot[2, 0] * a0 + rot[2, 1] * a1 + rot[2, 2] * a2)
+                    for r in range(3):
+                        pos[r] += mat[r, 0] * d0 + mat[r, 1] * d1 + mat[r, 2] * d2
+                    for r in range(3):
+                        for c in range(3):
+                            turned[r, c] = mat[r, 0] * rot[0, c] + mat[r, 1] * rot[1, c] + mat[r, 2] * rot[2, c]
+                    for r in range(3):
+                        for c in range(3):
+                            mat[r, c] = turned[r, c]
+                else:
+                    for r in range(3):
+                        pos[r] += (mat[r, 0] * joint_axis[k, 0] + mat[r, 1] * joint_axis[k, 1]
+                                   + mat[r, 2] * joint_axis[k, 2]) * q
+            for r in range(3):
+                xpos[b, i, r] = pos[r]
+                for c in range(3):
+                    xmat[b, i, r, c] = mat[r, c]
+    return xpos, xmat

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from pipeline import sample_kernels
 from pipeline.errors import InputError
 from pipeline.geometry import geom_signed_distance, pair_signed_distance
 from pipeline.grasps import GraspSet
@@ -86,6 +87,25 @@ def test_batched_kinematics_equals_mujoco(hand_name):
         np.testing.assert_allclose(xpos[i], data.xpos[kin.body_ids], atol=1e-12)
         np.testing.assert_allclose(xmat[i].reshape(-1, 9), data.xmat[kin.body_ids], atol=1e-12)
         np.testing.assert_allclose(site_pos[i], data.site_xpos[sites], atol=1e-12)
+
+
+@pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("hand_name", HANDS)
+def test_compiled_kinematics_equals_the_numpy_pass(hand_name, monkeypatch):
+    """The compiled forward pass gives the numpy pass's body poses to rounding (hinge and
+    slide joints, every body of the subtree)."""
+    hand = load_hand(hand_name)
+    palm_pos, palm_quat, joints = _random_configs(hand, np.random.default_rng(2), 64)
+    mats = np.empty((64, 9))
+    for i in range(64):
+        mujoco.mju_quat2Mat(mats[i], palm_quat[i])
+    kin = HandKinematics(hand.model, hand.palm_body_id, hand.joint_qpos_adr)
+    xpos, xmat = kin.forward(palm_pos, mats.reshape(-1, 3, 3), joints)
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    ref_pos, ref_mat = kin.forward(palm_pos, mats.reshape(-1, 3, 3), joints)
+    assert xpos.shape == ref_pos.shape and xmat.shape == ref_mat.shape
+    np.testing.assert_allclose(xpos, ref_pos, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(xmat, ref_mat, rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("hand_name", HANDS)
