@@ -171,8 +171,10 @@ def main() -> None:
                                             max_rounds=1)
         D = sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0)
         sample_seconds = time.perf_counter() - started
-        contact_map = build_contact_map(obj, "use", tmp / "contact", ContactParams(), seed=0,
-                                        spec=ROOT / "objects" / OBJECT / "use.json")
+        contact_maps = {intent: build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
+                                                  spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+                        for intent in FULL_SIZE_INTENTS}
+        contact_map = contact_maps["use"]
 
         rows = []
         runs = {}
@@ -301,10 +303,8 @@ def main() -> None:
         full_D = sample_grasps(obj, hand, tmp / "sample_full", SampleParams(), seed=0, workers=2)
         full_rows = []
         for intent in FULL_SIZE_INTENTS:
-            intent_map = build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
-                                           spec=ROOT / "objects" / OBJECT / f"{intent}.json")
             start, cpu = time.perf_counter(), cpu_seconds()
-            full = optimize_grasps(obj, intent_map, full_D, hand, tmp / f"opt_full_{intent}", params, seed=0,
+            full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}", params, seed=0,
                                    workers=2)
             seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]

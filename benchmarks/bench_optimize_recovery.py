@@ -159,8 +159,9 @@ def main() -> None:
             hand = load_hand(hand_name)
             sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_rounds=1)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
-            demos = thumb_touching_demos(obj, hand, grasp_qpos(hand, D), TRIALS)
-            rich, rich_links = contact_rich_demos(obj, hand, grasp_qpos(hand, D), TRIALS)
+            qpos = grasp_qpos(hand, D)
+            demos = thumb_touching_demos(obj, hand, qpos, TRIALS)
+            rich, rich_links = contact_rich_demos(obj, hand, qpos, TRIALS)
             links[hand_name] = (links_touching(obj, hand, demos), rich_links)
             rng = np.random.default_rng(0)
             for demo in rich:
