@@ -226,7 +226,12 @@ def main() -> None:
                                  s["max_penetration_mm"], s["coverage"]])
                     print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
                           flush=True)
-            body = (load_line(start_load) + f"Every bundled object x hand, default `SampleParams`, seed 0, "
+            wanted = SampleParams().min_grasps
+            reached = sum(row[2] >= wanted for row in rows)
+            fast = sum(row[3] < 10.0 for row in rows)
+            body = (load_line(start_load) + f"|D| >= {wanted} on {reached} of {len(rows)} object x hand; "
+                    f"under 10 s (the goal) on {fast} of {len(rows)}.\n\n"
+                    f"Every bundled object x hand, default `SampleParams`, seed 0, "
                     f"`workers={args.workers}` (CPU s: this process and its workers). The stage rejects "
                     "grasps that may be deeper than 2 mm (the check proves the bound on the continuous surfaces: cells of "
                     "the hand geoms and of the object whose samples leave room for a deeper point are split and measured "

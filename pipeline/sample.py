@@ -1954,6 +1954,9 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     if params.keep_per_seed < 1 or params.n_steps < 0 or params.max_rounds < 1 or params.seed_chunks < 1:
         raise InputError("sample: keep_per_seed, max_rounds and seed_chunks must be >= 1 and n_steps >= 0; "
                          "set e.g. sample.keep_per_seed=2")
+    if params.top_up_min_points < 1 or not params.top_up_factor > 0:
+        raise InputError("sample: top_up_min_points must be >= 1 and top_up_factor > 0; "
+                         "set e.g. sample.top_up_min_points=8 sample.top_up_factor=1.5")
     started = time.perf_counter()
     sampler = GraspSampler(obj, hand, params)
     per_point = params.keep_per_seed * len(params.roll_angles_deg) * len(params.approach_distances_m)
@@ -1966,8 +1969,8 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
                 break
             points_so_far = sum(r.counts["seeds"] for r in rounds) * params.keep_per_seed // per_point
             grasps_per_point = max(have / max(points_so_far, 1), 1.0)  # >= 1: a bounded next round
-            missing = int(math.ceil(1.1 * (params.min_grasps - have) / grasps_per_point))
-            rounds.append(runner.run(_round_tasks(params, seed, len(rounds), max(1, missing),
+            missing = int(math.ceil(params.top_up_factor * (params.min_grasps - have) / grasps_per_point))
+            rounds.append(runner.run(_round_tasks(params, seed, len(rounds), max(params.top_up_min_points, missing),
                                                   params.min_grasps - have)))
 
     def stack(name: str) -> np.ndarray:
@@ -1991,6 +1994,10 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
                "seed_distance": stack("seed_distance")},
     )
     total_s = time.perf_counter() - started
+    if len(grasps) < params.min_grasps:
+        log.warning("sample %s/%s: D has %d grasps, fewer than sample.min_grasps=%d after %d rounds; raise "
+                    "sample.max_rounds or sample.n_approach_points", obj.name, hand.name, len(grasps),
+                    params.min_grasps, len(rounds))
     out_dir = Path(out_dir)
     grasps.save(out_dir / GRASPS_FILE)
     summary: dict[str, Any] = {"hand": hand.name, "object": obj.name, "seed": seed,

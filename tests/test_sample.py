@@ -311,6 +311,19 @@ def test_default_D_has_2048_grasps_per_hand(prepared, hand, tmp_path):
     assert numbers["coverage"] >= DEFAULT_COVERAGE
 
 
+@pytest.mark.slow
+def test_default_D_reaches_2048_when_top_up_rounds_are_needed(tmp_path):
+    """The mug with Barrett: its first round yields ~1300 grasps, so D is topped up. Top-up rounds
+    of one approach point each (the yield said one was missing) once found none, and D ended at
+    2034 grasps after all ``max_rounds``."""
+    prepare_object(bundled_mesh("mug"), "mug", tmp_path / "mug", PrepareParams())
+    mug, hand = PreparedObject.load(tmp_path / "mug"), load_hand("barrett")
+    grasps = sample_grasps(mug, hand, tmp_path / "sample", SampleParams(), seed=0, workers=2)
+    summary = json.loads((tmp_path / "sample" / "sample.json").read_text())
+    assert summary["rounds"] >= 2, "the case needs a top-up round; pick another object or hand"
+    check_grasp_set(mug, hand, grasps, SampleParams().min_grasps, audit=40)
+
+
 def test_D_is_saved_and_loads_back(prepared, hand, sampled, tmp_path):
     out = tmp_path / "again"
     small = dataclasses.replace(SampleParams(), n_approach_points=2, min_grasps=1, n_steps=5)

@@ -38,6 +38,15 @@ class SampleParams:
     new approach points as the yield so far says are missing."""
     max_rounds: int = 4
     """Upper bound on the number of seeding rounds."""
+    top_up_factor: float = 1.5
+    """A top-up round seeds this many times the approach points that the yield so far (grasps
+    per point) says are missing: the yield of a few points varies widely (a point inside a
+    mug's handle may give none of its 32 grasps), and each further round costs its own
+    sequence of annealing steps (with 1.1, the mug needed a third round for a dozen grasps)."""
+    top_up_min_points: int = 8
+    """Fewest approach points of a top-up round. A round's cost is mostly its fixed number of
+    batched annealing steps, so 8 points cost about what 1 does; with 1 point, D of the mug
+    x Barrett once ended 14 grasps short after two top-up rounds that each found none."""
     seed_chunks: int = 4
     """Each round's approach points are split into this many chunks, each annealed, closed
     and checked with its own random stream (spawned from the seed per round and chunk), in
