@@ -42,7 +42,6 @@ import ctypes
 import dataclasses
 import logging
 import multiprocessing
-import pickle
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -72,6 +71,7 @@ from pipeline.tasks import (
     ThumbContactTask,
 )
 from pipeline.threads import one_blas_thread, use_one_blas_thread
+from pipeline.workers import load_payload, payload_file
 
 log = logging.getLogger("contactgrasp.optimize")
 
@@ -414,10 +414,10 @@ def l_grasp(hand: Any, contact_map: Any, grasps: GraspSet, params: OptimizeParam
 _WORKER: GraspOptimizer | None = None
 
 
-def _init_worker(payload: bytes) -> None:
+def _init_worker(payload_path: str) -> None:
     global _WORKER
     use_one_blas_thread()
-    hand_geometry, contact, object_sdf, params = pickle.loads(payload)
+    hand_geometry, contact, object_sdf, params = load_payload(payload_path)
     _WORKER = GraspOptimizer(hand_geometry, contact, object_sdf, params)
 
 
@@ -444,11 +444,11 @@ def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sd
         # As in a worker: more BLAS threads only spin on the optimizer's 22-column matrices.
         with one_blas_thread():
             return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
-    payload = pickle.dumps((hand_geometry, contact, portable_sdf(object_sdf), params))
     context = multiprocessing.get_context("spawn")
     results: list[GraspResult] = []
-    with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context,
-                             initializer=_init_worker, initargs=(payload,)) as pool:
+    with payload_file((hand_geometry, contact, portable_sdf(object_sdf), params)) as path, \
+            ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context,
+                                initializer=_init_worker, initargs=(path,)) as pool:
         for part in track(pool.map(_run_chunk, chunks), description, total=len(chunks)):
             results.extend(part)
     return results

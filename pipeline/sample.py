@@ -27,6 +27,7 @@ order: the same inputs and seed give bitwise the same D, whatever the number of 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import logging
@@ -47,6 +48,7 @@ from pipeline.params.sample import SampleParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
 from pipeline.threads import one_blas_thread, use_one_blas_thread
+from pipeline.workers import load_payload, payload_file
 
 log = logging.getLogger("contactgrasp.sample")
 
@@ -1752,14 +1754,12 @@ _WORKER_SAMPLER: GraspSampler | None = None
 _WORKER_READY_AT = 0.0  # time.time() when this worker's sampler was built
 
 
-def _init_worker(payload: bytes) -> None:
+def _init_worker(payload_path: str) -> None:
     """Builds the worker's own sampler once (imports, numba cache load and the sampler's
-    tables are the workers' start-up cost)."""
-    import pickle
-
+    tables are the workers' start-up cost) from the file of ``pipeline.workers.payload_file``."""
     global _WORKER_SAMPLER, _WORKER_READY_AT
     use_one_blas_thread()
-    obj, hand, params = pickle.loads(payload)
+    obj, hand, params = load_payload(payload_path)
     _WORKER_SAMPLER = GraspSampler(obj, hand, params)
     _WORKER_READY_AT = time.time()
 
@@ -1791,6 +1791,7 @@ class _ChunkRunner:
     def __init__(self, sampler: GraspSampler, workers: int):
         self.sampler, self.workers = sampler, max(1, int(workers))
         self.pool = None
+        self._payload = contextlib.ExitStack()  # the workers' start-up file, removed on exit
         self.ready: list = []  # futures of the workers' start-up pings
         self.started_at = 0.0
         self.worker_chunks = 0  # chunks the workers ran
@@ -1800,19 +1801,19 @@ class _ChunkRunner:
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        with self._payload:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True, cancel_futures=True)
 
     def _start_pool(self) -> None:
         import multiprocessing
-        import pickle
         from concurrent.futures import ProcessPoolExecutor
 
         s = self.sampler
-        payload = pickle.dumps((_portable_object(s.obj), s.hand, s.params))
         self.started_at = time.time()
+        path = self._payload.enter_context(payload_file((_portable_object(s.obj), s.hand, s.params)))
         self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(payload,))
+                                        initializer=_init_worker, initargs=(path,))
         # A worker takes its first chunk only once it has started (see _run_shared): a chunk
         # handed to a starting worker would wait while this process runs out of chunks.
         self.ready = [self.pool.submit(_worker_ready) for _ in range(self.workers - 1)]

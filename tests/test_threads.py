@@ -4,7 +4,6 @@ default threads ran the optimizer about 6x slower (see pipeline/threads.py)."""
 from __future__ import annotations
 
 import multiprocessing
-import pickle
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
@@ -23,6 +22,7 @@ from pipeline.params.sample import SampleParams
 from pipeline.sdf import portable_sdf
 from pipeline.tasks import ContactPoints, HandGeometry
 from pipeline.threads import blas_threads, one_blas_thread
+from pipeline.workers import load_payload, payload_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -50,14 +50,26 @@ def threads_in_a_worker(initializer, *initargs) -> int:
 def test_optimize_workers_run_one_blas_thread(bottle):
     hand, params = load_hand("allegro"), OptimizeParams()
     contact_map = attractive_vertices(bottle)
-    payload = pickle.dumps((HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
-                            portable_sdf(bottle.sdf), params))
-    assert threads_in_a_worker(optimize_module._init_worker, payload) == 1
+    payload = (HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
+               portable_sdf(bottle.sdf), params)
+    with payload_file(payload) as path:
+        assert threads_in_a_worker(optimize_module._init_worker, path) == 1
 
 
 def test_sample_workers_run_one_blas_thread(bottle):
-    payload = pickle.dumps((sample_module._portable_object(bottle), load_hand("barrett"), SampleParams()))
-    assert threads_in_a_worker(sample_module._init_worker, payload) == 1
+    payload = (sample_module._portable_object(bottle), load_hand("barrett"), SampleParams())
+    with payload_file(payload) as path:
+        assert threads_in_a_worker(sample_module._init_worker, path) == 1
+
+
+def test_worker_payload_file_loads_back_and_is_removed_even_after_an_error():
+    payload = {"grid": np.arange(200_000, dtype=float), "name": "bottle"}  # above a pipe's 64 KiB
+    with pytest.raises(RuntimeError, match="stage failed"):
+        with payload_file(payload) as path:
+            loaded = load_payload(path)
+            raise RuntimeError("stage failed")
+    assert loaded["name"] == "bottle" and np.array_equal(loaded["grid"], payload["grid"])
+    assert not Path(path).exists()
 
 
 def test_batch_job_processes_run_one_blas_thread():
