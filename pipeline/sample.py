@@ -856,6 +856,7 @@ class GraspSampler:
         self.dense = HandPoints.from_samples(self.hand_cell_points, self.charts.geom[chart], self.geom_body,
                                              params.dense_patch_m)
         self._group_layouts: dict[int, tuple] = {}  # see _group_layout
+        self._flat_point_sets: dict[int, tuple] = {}  # see _flat_points
         self.object_covers = [PointCover.of_mesh(obj.mesh, s)
                               for s in (params.object_point_spacing_m, *params.object_refine_spacings_m)]
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
@@ -996,6 +997,14 @@ class GraspSampler:
         if bodies is not None:
             close &= bodies[:, points.body_index]
         clearance = np.full((batch, len(self.kin.body_ids)), self.clearance_cap)
+        if sample_kernels.AVAILABLE:
+            local, local_start = self._flat_points(points)
+            world, pair_row, pair_group, pair_start = sample_kernels.posed_group_points(
+                xpos, xmat, close, points.body_index, local, local_start)
+            if len(world):
+                dist = np.minimum(self._distance_lower_bound(world, exact_band), self.clearance_cap)
+                sample_kernels.lower_clearance(clearance, dist, pair_row, points.body_index[pair_group], pair_start)
+            return clearance
         rows_of = [np.flatnonzero(close[:, g]) for g in range(len(points.local))]
         world = [xpos[rows, b, None, :] + local @ np.swapaxes(xmat[rows, b], 1, 2)
                  for rows, b, local in zip(rows_of, points.body_index, points.local)]
@@ -1303,6 +1312,16 @@ class GraspSampler:
         sizes, starts = all_sizes[group], all_starts[group]
         offset = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
         return np.repeat(rows, sizes), flat[np.repeat(starts, sizes) + offset]
+
+    def _flat_points(self, points: HandPoints) -> tuple[np.ndarray, np.ndarray]:
+        """(P, 3) the groups' body-frame points one group after another, and (G + 1,) where
+        each group starts: what the compiled ``posed_group_points`` takes; built once per set."""
+        flat = self._flat_point_sets
+        if id(points) not in flat:  # the point set is kept too, so that its id stays its own
+            sizes = np.fromiter((len(p) for p in points.local), dtype=np.int64, count=len(points.local))
+            flat[id(points)] = (points, np.ascontiguousarray(np.concatenate(points.local), dtype=np.float64),
+                                np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+        return flat[id(points)][1:]
 
     def _group_layout(self, points: HandPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(G,) sizes and start offsets of ``points``' groups in the (P,) concatenation of their

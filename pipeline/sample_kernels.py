@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance"]
+__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "lower_clearance", "posed_group_points"]
 
 
 @_compile
@@ -126,3 +126,66 @@ def forward_kinematics(palm_pos, palm_mat, joints, parent, offset_pos, offset_ma
                 for c in range(3):
                     xmat[b, i, r, c] = mat[r, c]
     return xpos, xmat
+
+
+@_compile
+def posed_group_points(xpos, xmat, close, body_index, local, local_start):
+    """World positions of the hand's point groups for every close (configuration, group) pair.
+
+    The compiled form of ``GraspSampler.body_clearance``'s per-group transforms: a list of
+    (rows, P_g, 3) products per call cost more than the distances they feed on the knife.
+
+    Args:
+        xpos (B, nb, 3), xmat (B, nb, 3, 3): body poses of B configurations.
+        close: (B, G) bool, the (configuration, group) pairs to pose.
+        body_index: (G,) each group's body.
+        local: (P, 3) every group's body-frame points, group after group; group g holds rows
+            ``local_start[g]:local_start[g + 1]``.
+
+    Returns:
+        world (K, 3): the points of every close pair, group-major and then by configuration
+        (the numpy path's order); pair_row (Q,) and pair_group (Q,): the pairs in that order;
+        pair_start (Q + 1,): pair q's points are rows ``pair_start[q]:pair_start[q + 1]``.
+    """
+    batch, groups = close.shape
+    pairs = 0
+    total = 0
+    for g in range(groups):
+        size = local_start[g + 1] - local_start[g]
+        for b in range(batch):
+            if close[b, g]:
+                pairs += 1
+                total += size
+    world = np.empty((total, 3))
+    pair_row = np.empty(pairs, dtype=np.int64)
+    pair_group = np.empty(pairs, dtype=np.int64)
+    pair_start = np.empty(pairs + 1, dtype=np.int64)
+    q = 0
+    k = 0
+    for g in range(groups):
+        body = body_index[g]
+        for b in range(batch):
+            if not close[b, g]:
+                continue
+            pair_row[q], pair_group[q], pair_start[q] = b, g, k
+            q += 1
+            for p in range(local_start[g], local_start[g + 1]):
+                l0, l1, l2 = local[p, 0], local[p, 1], local[p, 2]
+                for r in range(3):
+                    world[k, r] = xpos[b, body, r] + (xmat[b, body, r, 0] * l0 + xmat[b, body, r, 1] * l1
+                                                      + xmat[b, body, r, 2] * l2)
+                k += 1
+    pair_start[pairs] = k
+    return world, pair_row, pair_group, pair_start
+
+
+@_compile
+def lower_clearance(clearance, dist, pair_row, pair_body, pair_start):
+    """clearance[row, body] = min(clearance[row, body], least ``dist`` of the pair's points)
+    for every pair of :func:`posed_group_points` (in place)."""
+    for q in range(len(pair_row)):
+        least = clearance[pair_row[q], pair_body[q]]
+        for k in range(pair_start[q], pair_start[q + 1]):
+            if dist[k] < least:
+                least = dist[k]
+        clearance[pair_row[q], pair_body[q]] = least

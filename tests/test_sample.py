@@ -108,6 +108,34 @@ def test_compiled_kinematics_equals_the_numpy_pass(hand_name, monkeypatch):
     np.testing.assert_allclose(xmat, ref_mat, rtol=0, atol=1e-14)
 
 
+@pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_body_clearance_equals_the_numpy_pass(prepared, hand, monkeypatch):
+    """Posing the hand's point groups and taking each body's least distance in compiled
+    passes gives the numpy pass's clearances to rounding: both point sets, grid alone and
+    exact band, with and without a body mask, for hands near, touching and inside the object."""
+    sampler = GraspSampler(prepared, hand, SampleParams())
+    rng = np.random.default_rng(3)
+    count = 96
+    surface = prepared.mesh.vertices[rng.integers(0, len(prepared.mesh.vertices), count)]
+    palm_pos = surface + rng.normal(scale=0.03, size=(count, 3))
+    quat = rng.normal(size=(count, 4))
+    mats = np.empty((count, 9))
+    for i in range(count):
+        mujoco.mju_quat2Mat(mats[i], quat[i] / np.linalg.norm(quat[i]))
+    dofs = rng.uniform(hand.dof_lower, hand.dof_upper, size=(count, len(hand.dof_names)))
+    xpos, xmat = sampler.kin.forward(palm_pos, mats.reshape(-1, 3, 3), hand.joints_from_dofs(dofs))
+    mask = rng.random((count, len(sampler.kin.body_ids))) < 0.5
+    cases = [(points, exact, bodies) for points in (sampler.coarse, sampler.dense)
+             for exact in (False, True) for bodies in (None, mask)]
+    compiled = [sampler.body_clearance(xpos, xmat, points, exact, bodies) for points, exact, bodies in cases]
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    for (points, exact, bodies), clearance in zip(cases, compiled):
+        reference = sampler.body_clearance(xpos, xmat, points, exact, bodies)
+        np.testing.assert_allclose(clearance, reference, rtol=0, atol=1e-12)
+    measured = compiled[2]  # the dense points, exact near the surface
+    assert (measured < 0).any() and ((measured > 0) & (measured < sampler.clearance_cap)).any()
+
+
 @pytest.mark.parametrize("hand_name", HANDS)
 def test_surface_points_lie_on_every_collision_geom(hand_name):
     hand = load_hand(hand_name)
