@@ -682,6 +682,10 @@ def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 
     return dist
 
 
+# The 8 corners of a grid cell as offsets in cell units.
+_CELL_CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=float)
+
+
 class GridQuery:
     """The object's ``ObjectSDF`` with its grid part evaluated by scipy.ndimage's arithmetic.
 
@@ -723,6 +727,37 @@ class GridQuery:
         if exact_band and exact.any():
             dist[exact] = self.sdf.query(points[exact])[0]
         return dist
+
+    def proven_distance(self, points: np.ndarray, need: np.ndarray, far: float) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) signed distances of (N, 3) points as :meth:`distance` gives them, and (N,) the
+        same made exact wherever the grid cannot prove ``distance >= need`` (N,).
+
+        Trilinear interpolation overestimates the distance near convex edges: outside the
+        exact band by up to 0.64 mm on the knife's blade (0.42-0.49 mm on the other bundled
+        objects, 100,000 points each). The nodes near the surface hold exact distances and
+        the distance is 1-Lipschitz, so ``d(p) >= interp(p) - sum_c w_c |p - c|`` over the
+        cell's corners c with their trilinear weights w_c: a point whose bound reaches
+        ``need`` provably does; the others are measured exactly (as the band's points are).
+        The bound holds where the corners are exact nodes, within 3 cells of the surface
+        (``pipeline.sdf.grid_signed_distance``); farther points are farther than any ``need``
+        of the penetration check.
+        """
+        u = (points - self.origin) / self.spacing
+        dist = _trilinear(self.values, u, "constant", far)
+        fraction = u - np.floor(u)
+        slack = np.zeros(len(points))
+        for corner in _CELL_CORNERS:
+            weight = np.prod(np.where(corner, fraction, 1.0 - fraction), axis=1)
+            slack += weight * np.sqrt(np.einsum("ij,ij->i", fraction - corner, fraction - corner))
+        # float32 node values round by ~1e-8 m: 1 um covers it.
+        unproven = (np.abs(dist) < self.band) | (dist - self.spacing * slack - 1e-6 < need)
+        unproven &= dist < far  # off the grid: farther than the padding from the object
+        proven = dist.copy()
+        if unproven.any():
+            proven[unproven] = self.sdf.exact.query(points[unproven])[0]
+        band = np.abs(dist) < self.band
+        dist[band] = proven[band]  # exact in the band, as distance() answers
+        return dist, proven
 
     def query(self, points: np.ndarray, exact_band: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(N,) signed distances and (N, 3) outward unit gradients of (N, 3) points.
@@ -966,6 +1001,15 @@ class GraspSampler:
         if near.any():
             bound[near] = self.obj.sdf.signed_distance(points[near])
         return bound
+
+    def _proven_distance(self, points: np.ndarray, need: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) signed distances as :meth:`_distance_lower_bound` gives them, and (N,) the same
+        made exact wherever the grid alone cannot prove ``distance >= need`` (see
+        ``GridQuery.proven_distance``)."""
+        if self.grid is not None:
+            return self.grid.proven_distance(points, need, far=1.0)
+        dist = self._distance_lower_bound(points)  # exact near the object already
+        return dist, dist
 
     def body_clearance(self, xpos: np.ndarray, xmat: np.ndarray, points: HandPoints,
                        exact_band: bool = True, bodies: np.ndarray | None = None) -> np.ndarray:
@@ -1266,9 +1310,15 @@ class GraspSampler:
         while rows.size:
             body = self.geom_body[self.charts.geom[cells[0]]]
             world = xpos[rows, body] + np.einsum("pij,pj->pi", xmat[rows, body], local)
-            dist = self._distance_lower_bound(world)
+            # A cell settles when its sample's distance leaves room for its radius: that
+            # distance must be proven, not interpolated (the grid can overestimate it). The
+            # clearance stays body_clearance's measure of the same points.
+            if certify:
+                measured, dist = self._proven_distance(world, radius - limit)
+            else:
+                measured = dist = self._distance_lower_bound(world)
             if first:
-                np.minimum.at(clearance, (rows, body), np.minimum(dist, self.clearance_cap))
+                np.minimum.at(clearance, (rows, body), np.minimum(measured, self.clearance_cap))
                 first = False
             np.maximum.at(depth, (rows, body), -dist)
             unsettled = dist - radius < -limit

@@ -168,6 +168,36 @@ def test_grid_query_equals_object_sdf(prepared):
     assert np.all(approx >= exact - 1e-9) and np.all(approx <= exact + 0.02)
 
 
+def test_proven_distance_never_passes_a_point_the_grid_overestimates(prepared):
+    """Interpolated distances can exceed the truth (near convex edges); a penetration proof
+    that settled cells on them could pass a hand deeper than the bound. ``proven_distance``
+    returns, for every point, the exact distance or a value whose point provably reaches
+    the asked distance."""
+    grid = GridQuery(prepared.sdf)
+    rng = np.random.default_rng(4)
+    surface = prepared.mesh.sample(50_000)
+    directions = rng.normal(size=surface.shape)
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = surface + directions * rng.uniform(0.0, 4 * grid.spacing, size=(len(surface), 1))
+    interpolated = grid.distance(points, far=1.0, exact_band=False)
+    exact = prepared.sdf.exact.query(points)[0]
+    # Ask each point for a little less than its interpolated distance: where the grid
+    # overestimates by more, the grid alone would wrongly prove it.
+    need = interpolated - 0.0002
+    fooled = (interpolated >= need) & (exact < need)
+    assert fooled.sum() >= 10, "no overestimated point: the case tests nothing"
+    reported, proven = grid.proven_distance(points, need, far=1.0)
+    np.testing.assert_array_equal(reported, grid.distance(points, far=1.0))
+    measured = proven == exact
+    assert np.all(measured | (exact >= need))
+    assert np.all(measured[fooled])
+    # The check's own ask (cell radius minus the bound, ~1.4 mm) is proven from the grid
+    # alone a cell beyond the exact band: the proof does not fall back on exact queries.
+    checked = grid.proven_distance(points, np.full(len(points), 0.0014), far=1.0)[1]
+    beyond = interpolated > 2 * grid.spacing
+    assert beyond.sum() > 1000 and np.array_equal(checked[beyond], interpolated[beyond])
+
+
 @pytest.mark.parametrize("mode", ["constant", "nearest"])
 def test_compiled_trilinear_is_bitwise_scipy(prepared, mode):
     """The sampler's compiled grid interpolation gives scipy's map_coordinates bits, inside the
