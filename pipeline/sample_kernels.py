@@ -186,6 +186,5 @@ def lower_clearance(clearance, dist, pair_row, pair_body, pair_start):
     for q in range(len(pair_row)):
         least = clearance[pair_row[q], pair_body[q]]
         for k in range(pair_start[q], pair_start[q + 1]):
-            if dist[k] < least:
-                least = dist[k]
+            least = min(least, dist[k])
         clearance[pair_row[q], pair_body[q]] = least
