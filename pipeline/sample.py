@@ -1318,9 +1318,9 @@ class GraspSampler:
             else:
                 measured = dist = self._distance_lower_bound(world)
             if first:
-                np.minimum.at(clearance, (rows, body), np.minimum(measured, self.clearance_cap))
+                _scatter(clearance, rows, body, np.minimum(measured, self.clearance_cap), largest=False)
                 first = False
-            np.maximum.at(depth, (rows, body), -dist)
+            _scatter(depth, rows, body, -dist, largest=True)
             unsettled = dist - radius < -limit
             # Sampled deeper than the bound, or unsettled at the smallest cells: too deep.
             final = unsettled & ((radius <= smallest) | (dist < -limit))
@@ -1453,7 +1453,7 @@ class GraspSampler:
                 break
             dist = _geom_pair_distance(model, ids, flat_pos, flat_mat, rows, cover.points[index])
             owner = (rows // count, body[rows % count])
-            np.maximum.at(depth, owner, -dist)
+            _scatter(depth, owner[0], owner[1], -dist, largest=True)
             unsettled = dist - cover.radius < -limit
             last = level == len(self.object_covers) - 1
             # Sampled deeper than the bound, or unsettled at the finest cover: too deep.
@@ -1474,6 +1474,16 @@ class GraspSampler:
         fixed = ~self.body_drives.any(axis=1)  # (nb,)
         xpos, xmat = self.kin.forward(palm_pos, palm_mat, self.hand.joints_from_dofs(dofs))
         return self.penetration_check(xpos, xmat, fixed, certify=False)[1].any(axis=1)
+
+
+def _scatter(target: np.ndarray, rows: np.ndarray, cols: np.ndarray, values: np.ndarray, largest: bool) -> None:
+    """target[rows, cols] = max (``largest``) or min of itself and values, repeated indices
+    included (``np.maximum.at`` / ``np.minimum.at``), in place."""
+    if sample_kernels.AVAILABLE:
+        sample_kernels.scatter_extreme(target, np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64),
+                                       np.asarray(values, dtype=np.float64), largest)
+    else:
+        (np.maximum if largest else np.minimum).at(target, (rows, cols), values)
 
 
 def _geom_pair_distance(model: mujoco.MjModel, ids: np.ndarray, flat_pos: np.ndarray, flat_mat: np.ndarray,

@@ -18,7 +18,8 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "lower_clearance", "posed_group_points"]
+__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "lower_clearance", "posed_group_points",
+           "scatter_extreme"]
 
 
 @_compile
@@ -188,3 +189,15 @@ def lower_clearance(clearance, dist, pair_row, pair_body, pair_start):
         for k in range(pair_start[q], pair_start[q + 1]):
             least = min(least, dist[k])
         clearance[pair_row[q], pair_body[q]] = least
+
+
+@_compile
+def scatter_extreme(target, rows, cols, values, largest):
+    """``np.maximum.at(target, (rows, cols), values)`` (``largest``) or ``np.minimum.at``, in
+    place: numpy's unbuffered ``ufunc.at`` cost the penetration check ~5 % of its time."""
+    for i in range(len(rows)):
+        r, c, v = rows[i], cols[i], values[i]
+        if largest:
+            target[r, c] = max(target[r, c], v)
+        else:
+            target[r, c] = min(target[r, c], v)

@@ -136,6 +136,20 @@ def test_compiled_body_clearance_equals_the_numpy_pass(prepared, hand, monkeypat
     assert (measured < 0).any() and ((measured > 0) & (measured < sampler.clearance_cap)).any()
 
 
+@pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("largest", [True, False])
+def test_compiled_scatter_equals_numpy_ufunc_at(largest):
+    """The penetration check's per-(grasp, body) extremes: repeated indices keep the extreme."""
+    rng = np.random.default_rng(6)
+    rows, cols = rng.integers(0, 7, 500), rng.integers(0, 5, 500)  # many repeats
+    values = rng.normal(size=500)
+    target = rng.normal(size=(7, 5))
+    expected = target.copy()
+    (np.maximum if largest else np.minimum).at(expected, (rows, cols), values)
+    sample_kernels.scatter_extreme(target, rows, cols, values, largest)
+    np.testing.assert_array_equal(target, expected)
+
+
 @pytest.mark.parametrize("hand_name", HANDS)
 def test_surface_points_lie_on_every_collision_geom(hand_name):
     hand = load_hand(hand_name)
