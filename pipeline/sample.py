@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -660,6 +661,14 @@ class HandPoints:
     def count(self) -> int:
         return sum(len(p) for p in self.local)
 
+    @functools.cached_property
+    def flat_local(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, 3) the groups' body-frame points one group after another, and (G + 1,) where
+        each group starts: what the compiled ``posed_group_points`` takes."""
+        sizes = np.fromiter((len(p) for p in self.local), dtype=np.int64, count=len(self.local))
+        return (np.ascontiguousarray(np.concatenate(self.local), dtype=np.float64),
+                np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+
 # --------------------------------------------------------------------------------------------
 # Fast queries of the object's signed-distance grid.
 
@@ -749,13 +758,13 @@ class GridQuery:
         for corner in _CELL_CORNERS:
             weight = np.prod(np.where(corner, fraction, 1.0 - fraction), axis=1)
             slack += weight * np.sqrt(np.einsum("ij,ij->i", fraction - corner, fraction - corner))
+        band = np.abs(dist) < self.band
         # float32 node values round by ~1e-8 m: 1 um covers it.
-        unproven = (np.abs(dist) < self.band) | (dist - self.spacing * slack - 1e-6 < need)
+        unproven = band | (dist - self.spacing * slack - 1e-6 < need)
         unproven &= dist < far  # off the grid: farther than the padding from the object
         proven = dist.copy()
         if unproven.any():
             proven[unproven] = self.sdf.exact.query(points[unproven])[0]
-        band = np.abs(dist) < self.band
         dist[band] = proven[band]  # exact in the band, as distance() answers
         return dist, proven
 
@@ -891,7 +900,6 @@ class GraspSampler:
         self.dense = HandPoints.from_samples(self.hand_cell_points, self.charts.geom[chart], self.geom_body,
                                              params.dense_patch_m)
         self._group_layouts: dict[int, tuple] = {}  # see _group_layout
-        self._flat_point_sets: dict[int, tuple] = {}  # see _flat_points
         self.object_covers = [PointCover.of_mesh(obj.mesh, s)
                               for s in (params.object_point_spacing_m, *params.object_refine_spacings_m)]
         self.geom_radius = geom_bounding_radius(model, self.geom_ids)
@@ -1042,12 +1050,13 @@ class GraspSampler:
             close &= bodies[:, points.body_index]
         clearance = np.full((batch, len(self.kin.body_ids)), self.clearance_cap)
         if sample_kernels.AVAILABLE:
-            local, local_start = self._flat_points(points)
             world, pair_row, pair_group, pair_start = sample_kernels.posed_group_points(
-                xpos, xmat, close, points.body_index, local, local_start)
+                xpos, xmat, close, points.body_index, *points.flat_local)
             if len(world):
                 dist = np.minimum(self._distance_lower_bound(world, exact_band), self.clearance_cap)
-                sample_kernels.lower_clearance(clearance, dist, pair_row, points.body_index[pair_group], pair_start)
+                sizes = np.diff(pair_start)
+                _scatter(clearance, np.repeat(pair_row, sizes), np.repeat(points.body_index[pair_group], sizes),
+                         dist, largest=False)
             return clearance
         rows_of = [np.flatnonzero(close[:, g]) for g in range(len(points.local))]
         world = [xpos[rows, b, None, :] + local @ np.swapaxes(xmat[rows, b], 1, 2)
@@ -1362,16 +1371,6 @@ class GraspSampler:
         sizes, starts = all_sizes[group], all_starts[group]
         offset = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
         return np.repeat(rows, sizes), flat[np.repeat(starts, sizes) + offset]
-
-    def _flat_points(self, points: HandPoints) -> tuple[np.ndarray, np.ndarray]:
-        """(P, 3) the groups' body-frame points one group after another, and (G + 1,) where
-        each group starts: what the compiled ``posed_group_points`` takes; built once per set."""
-        flat = self._flat_point_sets
-        if id(points) not in flat:  # the point set is kept too, so that its id stays its own
-            sizes = np.fromiter((len(p) for p in points.local), dtype=np.int64, count=len(points.local))
-            flat[id(points)] = (points, np.ascontiguousarray(np.concatenate(points.local), dtype=np.float64),
-                                np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
-        return flat[id(points)][1:]
 
     def _group_layout(self, points: HandPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(G,) sizes and start offsets of ``points``' groups in the (P,) concatenation of their

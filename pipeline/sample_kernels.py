@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "lower_clearance", "posed_group_points",
+__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "posed_group_points",
            "scatter_extreme"]
 
 
@@ -178,17 +178,6 @@ def posed_group_points(xpos, xmat, close, body_index, local, local_start):
                 k += 1
     pair_start[pairs] = k
     return world, pair_row, pair_group, pair_start
-
-
-@_compile
-def lower_clearance(clearance, dist, pair_row, pair_body, pair_start):
-    """clearance[row, body] = min(clearance[row, body], least ``dist`` of the pair's points)
-    for every pair of :func:`posed_group_points` (in place)."""
-    for q in range(len(pair_row)):
-        least = clearance[pair_row[q], pair_body[q]]
-        for k in range(pair_start[q], pair_start[q + 1]):
-            least = min(least, dist[k])
-        clearance[pair_row[q], pair_body[q]] = least
 
 
 @_compile
