@@ -65,6 +65,22 @@ narrower band pins the parts closer but gives fewer attractive points; a wider o
 points but a wider set of poses of zero L."""
 ISSUE = Perturbation()
 HOPS = 16
+KICK = ISSUE.scaled(0.5, 0.5, 0.5)
+"""A basin hop's kick (``run_trial``'s default): half the issue's perturbation."""
+PALM_KICK = ISSUE.scaled(0.5, 0.5, 0.0)
+"""A basin hop's kick that leaves the joints alone."""
+DENSITY_ROWS = {
+    "map of 2048 points, drive-out": (2048, 0, KICK),
+    "map of 4096 points, drive-out": (4096, 0, KICK),
+    "map of 8192 points, drive-out": (8192, 0, KICK),
+    "map of 16384 points, drive-out": (16384, 0, KICK),
+    f"map of 8192 points, drive-out, {HOPS} basin hops": (8192, HOPS, KICK),
+    f"map of 8192 points, drive-out, {HOPS} palm-only basin hops": (8192, HOPS, PALM_KICK),
+}
+"""The density sweep (issue-size starts, 5 mm band, drive-out): name -> (contact map
+points, basin hops, their kick). The demo map is sampled with that many surface points,
+and the optimizer's subsampling caps (500 attractive, 2000 repulsive at the default 2048)
+are scaled with it. A denser map marks the demonstration's contact patches more finely."""
 PERTURBATIONS = {
     "issue: 2 cm, 20 deg, 0.1 rad": (ISSUE, 0),
     f"issue, then {HOPS} basin hops": (ISSUE, HOPS),
@@ -87,14 +103,23 @@ def _band_name(width_m: float) -> str:
     return f"band {1e3 * width_m:g} mm, drive-out"
 
 
-def _variant(name: str) -> tuple[dict, float]:
-    """(OptimizeParams overrides, demo map contact distance m) of a variant or band width."""
-    from pipeline.params import ContactParams
+def _variant(name: str) -> tuple[dict, object]:
+    """(OptimizeParams overrides, demo map ContactParams) of a variant, band width or map density."""
+    from pipeline.params import ContactParams, OptimizeParams
 
     if name in VARIANTS:
-        return VARIANTS[name], ContactParams().demo_distance_m
+        return VARIANTS[name], ContactParams()
+    if name in DENSITY_ROWS:
+        points = DENSITY_ROWS[name][0]
+        # The optimizer's subsampling caps grow with the map, so that it sees the denser map.
+        scale = points / ContactParams().n_points
+        defaults = OptimizeParams()
+        caps = {"max_attractive_points": round(defaults.max_attractive_points * scale),
+                "max_repulsive_points": round(defaults.max_repulsive_points * scale)}
+        return BAND | caps, dataclasses.replace(ContactParams(), n_points=points)
     width = next(w for w in BAND_SWEEP_M if _band_name(w) == name)
-    return {"attract_tolerance_m": width, "repulse_distance_m": width}, width
+    return ({"attract_tolerance_m": width, "repulse_distance_m": width},
+            dataclasses.replace(ContactParams(), demo_distance_m=width))
 
 
 def trial(task: tuple) -> TrialResult | None:
@@ -104,12 +129,17 @@ def trial(task: tuple) -> TrialResult | None:
     from pipeline.hands import load_hand
     from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
-    from pipeline.params import ContactParams, OptimizeParams
-    from pipeline.recovery import demo_contact_map, run_trial
+    from pipeline.params import OptimizeParams
+    from pipeline.recovery import (
+        demo_contact_map,
+        joints_moving,
+        run_trial,
+        touched_links,
+    )
     from pipeline.tasks import ContactPoints, HandGeometry
 
     hand_name, prepare_dir, demo, start, variant, hops = task
-    overrides, demo_distance = _variant(variant)
+    overrides, contact_params = _variant(variant)
     if (hand_name, variant) not in _CACHE:
         hand = load_hand(hand_name)
         params = dataclasses.replace(OptimizeParams(), **overrides)
@@ -117,12 +147,14 @@ def trial(task: tuple) -> TrialResult | None:
                                       HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[hand_name, variant]
     try:
-        contact_map = demo_contact_map(obj, hand, demo,
-                                       dataclasses.replace(ContactParams(), demo_distance_m=demo_distance))
+        contact_map = demo_contact_map(obj, hand, demo, contact_params)
     except ContactMapError:
         return None  # no surface point within the band of the demonstrating hand
     optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
-    return run_trial(optimizer, hand, demo, start, hops=hops, rng=np.random.default_rng(1))
+    touched = joints_moving(hand, touched_links(obj, hand, demo[None], contact_params)[0])
+    kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else KICK
+    return run_trial(optimizer, hand, demo, start, hops=hops, kick=kick, rng=np.random.default_rng(1),
+                     touched=touched)
 
 
 def _band_sweep_verdict(band_rows: list[list]) -> str:
@@ -134,6 +166,16 @@ def _band_sweep_verdict(band_rows: list[list]) -> str:
             best[row[0]] = (rate, row[1])
     parts = ", ".join(f"{hand} {rate} % ({variant.split(',')[0]})" for hand, (rate, variant) in best.items())
     return f"Best success per hand: {parts} (goal 90 %)."
+
+
+def _density_verdict(density_rows: list[list]) -> str:
+    """One sentence on the success rates of the density sweep per hand, from its rows."""
+    parts = []
+    for hand_name in HANDS:
+        rates = [f"{row[5]} ({row[1].removeprefix('map of ').replace(', drive-out', '')})"
+                 for row in density_rows if row[0] == hand_name]
+        parts.append(f"{hand_name} " + ", ".join(rates))
+    return "Success: " + "; ".join(parts) + "."
 
 
 def main() -> None:
@@ -179,6 +221,9 @@ def main() -> None:
                         for width in BAND_SWEEP_M:
                             tasks.append((hand_name, str(tmp / "prepare"), demo, start, _band_name(width), 0))
                             kinds.append((hand_name, "band sweep", _band_name(width)))
+                        for name, (_, density_hops, _) in DENSITY_ROWS.items():
+                            tasks.append((hand_name, str(tmp / "prepare"), demo, start, name, density_hops))
+                            kinds.append((hand_name, "density", name))
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
@@ -202,6 +247,26 @@ def main() -> None:
             for hand_name, variant, kind in itertools.product(HANDS, VARIANTS, PERTURBATIONS)]
     band_rows = [row(hand_name, _band_name(width), "band sweep", ISSUE_KIND)
                  for hand_name, width in itertools.product(HANDS, BAND_SWEEP_M)]
+    density_rows = []
+    for hand_name, name in itertools.product(HANDS, DENSITY_ROWS):
+        seconds = [res.cpu_seconds for res, k in zip(results, kinds) if k == (hand_name, "density", name) and res]
+        density_rows.append(row(hand_name, name, "density", ISSUE_KIND) + [float(np.median(seconds))])
+    # The issue-size rows whose joint errors are split into the joints the map touches and the others.
+    touched_variants = ((BAND_VARIANT, ISSUE_KIND), ("map of 16384 points, drive-out", "density"),
+                        (f"map of 8192 points, drive-out, {HOPS} basin hops", "density"),
+                        (f"map of 8192 points, drive-out, {HOPS} palm-only basin hops", "density"))
+    touched_rows = []
+    for hand_name, (variant, kind) in itertools.product(HANDS, touched_variants):
+        r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant) and res]
+        palm = [res.palm_mm < CRITERION.palm_mm and res.angle_deg < CRITERION.angle_deg for res in r]
+        joints = len(load_hand(hand_name).joint_qpos_adr)
+        touched_rows.append([
+            hand_name, variant, len(r), f"{np.mean([res.touched_joints for res in r]):.1f} of {joints}",
+            f"{100 * np.mean([res.outcome(CRITERION) == 'recovered' for res in r]):.0f} %",
+            f"{100 * np.mean(palm):.0f} %",
+            f"{100 * np.mean([p and res.touched_joint_rms_rad < CRITERION.joint_rms_rad for p, res in zip(palm, r)]):.0f} %",
+            float(np.nanmedian([res.touched_joint_rms_rad for res in r])),
+            float(np.median([res.joint_rms_rad for res in r]))])
     rich_rows = [row(hand_name, BAND_VARIANT, RICH_KIND, RICH_KIND) for hand_name in HANDS]
     link_rows = [[hand_name, f"{np.mean(thumb):.1f} ({thumb.min()}-{thumb.max()})",
                   f"{np.mean(rich):.1f} ({rich.min()}-{rich.max()})"]
@@ -239,6 +304,31 @@ drive-out" variant again; *no map*: the demonstration has no surface point withi
 the hand (the map has no attractive point), a failed trial. {_band_sweep_verdict(band_rows)}
 
 {markdown_table(header, band_rows)}
+
+## Contact map density, issue-size starts
+
+The same starts and demonstrations as the issue rows above, 5 mm band, drive-out on; per
+row the demo map sampled with N surface points (`ContactParams.n_points`, default 2048),
+the optimizer's subsampling caps (`max_attractive_points`, `max_repulsive_points`) scaled
+by N / 2048 so that it uses the denser map; the 2048 row is the "{BAND_VARIANT}" variant
+again. The last column is the median CPU time of one trial (its optimization, basin hops
+included). {_density_verdict(density_rows)}
+
+{markdown_table(header + ["median CPU s per trial"], density_rows)}
+
+## Joints the map touches
+
+A demo map's attractive points lie on the links the demonstration touches; a joint that
+moves none of them (`pipeline.recovery.joints_moving`: the touched links' own joints and
+their ancestors') changes no attraction, and repulsion sees it only if its links come
+within the band of the surface. Its start error (0.1 rad noise) mostly stays. Per issue-size
+row: the touched joints (mean over trials), the success rate, the rate of the palm
+criterion alone, and the rate with the joint criterion judged on the touched joints only
+(what the rate would be if the other joints' error, the perturbation's, were not counted).
+
+{markdown_table(["hand", "variant", "trials", "joints touched", "success", "palm within",
+                 "palm within and touched joints < 0.1 rad", "median touched-joint RMS rad",
+                 "median joint RMS rad"], touched_rows)}
 
 ## Demonstrations that touch with more links
 

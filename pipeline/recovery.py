@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +81,11 @@ class TrialResult:
         start_depth_mm: penetration of the (clipped) start, millimetres (the optimizer's
             measure: hand samples in the object and contact points inside hand parts).
         penetration_mm: penetration of the result, millimetres.
+        cpu_seconds: process CPU time of the optimization, basin hops included, seconds.
+        touched_joints: how many joints move a link the demo map touches (``run_trial``'s
+            ``touched``; 0 where not asked for).
+        touched_joint_rms_rad: joint RMS error over those joints, radians; NaN where not
+            asked for or none.
     """
 
     palm_mm: float
@@ -91,6 +97,9 @@ class TrialResult:
     start_moved: bool
     start_depth_mm: float = 0.0
     penetration_mm: float = 0.0
+    cpu_seconds: float = 0.0
+    touched_joints: int = 0
+    touched_joint_rms_rad: float = float("nan")
 
     def outcome(self, criterion: RecoveryCriterion) -> str:
         """'recovered', 'stuck' (never left the start), 'local minimum' (L above ten times
@@ -162,22 +171,45 @@ def thumb_touching_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> n
     return np.asarray(qpos)[order[:count]]
 
 
-def links_touching(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParams = ContactParams(),
-                   seed: int = 0) -> np.ndarray:
-    """How many hand links each configuration of ``qpos`` (M, nq) would get attractive points
-    from in its own ``contact --demo`` map, (M,): the distinct bodies nearest to the surface
-    points (the map's ``n_points`` samples, drawn with ``seed``) that lie within
-    ``demo_distance_m`` of the hand's collision geoms."""
+def touched_links(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParams | None = None,
+                  seed: int = 0) -> list[np.ndarray]:
+    """The hand links each configuration of ``qpos`` (M, nq) would get attractive points from
+    in its own ``contact --demo`` map: per configuration the sorted MuJoCo body ids nearest
+    to the surface points (the map's ``n_points`` samples, drawn with ``seed``) that lie
+    within ``demo_distance_m`` of the hand's collision geoms (default ``ContactParams()``)."""
+    params = params if params is not None else ContactParams()
     points, _ = sample_surface(obj.mesh, params.n_points, seed)
     model, geoms = hand.model, np.asarray(hand.collision_geom_ids)
     data = mujoco.MjData(model)
-    counts = np.zeros(len(qpos), dtype=int)
-    for i, q in enumerate(qpos):
+    links = []
+    for q in qpos:
         data.qpos[:] = q
         update_kinematics(model, data)
         dist, column = nearest_part(model, data, geoms, points)[:2]
-        counts[i] = len(np.unique(model.geom_bodyid[geoms[column[dist <= params.demo_distance_m]]]))
-    return counts
+        links.append(np.unique(model.geom_bodyid[geoms[column[dist <= params.demo_distance_m]]]))
+    return links
+
+
+def links_touching(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParams = ContactParams(),
+                   seed: int = 0) -> np.ndarray:
+    """How many hand links each configuration of ``qpos`` (M, nq) would get attractive points
+    from in its own ``contact --demo`` map, (M,) (the lengths of :func:`touched_links`)."""
+    return np.array([len(links) for links in touched_links(obj, hand, qpos, params, seed)], dtype=int)
+
+
+def joints_moving(hand: Any, bodies: np.ndarray) -> np.ndarray:
+    """(J,) True for the joints of ``hand.joint_qpos_adr`` that move one of ``bodies``
+    (MuJoCo body ids): the joint's body is the body or one of its ancestors. Only these
+    joints change where a demo map's attractive points are touched; the others are seen by
+    the map only through repulsion, if their links come near the surface."""
+    model = hand.model
+    moved = np.zeros(model.nbody, dtype=bool)  # bodies whose pose some touched link depends on
+    for body in np.asarray(bodies, dtype=int):
+        while body > 0 and not moved[body]:
+            moved[body] = True
+            body = model.body_parentid[body]
+    joint_of_adr = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
+    return np.array([moved[model.jnt_bodyid[joint_of_adr[int(adr)]]] for adr in hand.joint_qpos_adr], dtype=bool)
 
 
 def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -190,7 +222,7 @@ def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tup
 
 def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,
               kick: Perturbation = Perturbation().scaled(0.5, 0.5, 0.5),
-              rng: np.random.Generator | None = None) -> TrialResult:
+              rng: np.random.Generator | None = None, touched: np.ndarray | None = None) -> TrialResult:
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
     demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
 
@@ -199,10 +231,14 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     of lower L within the 2 mm penetration bound. The demonstration never enters the
     search, so a hop that ends far from it with an L as low as its own shows that the map
     does not determine the pose, whatever the solver.
+
+    ``touched`` (J,): optional mask of the joints that move a link the demonstration's map
+    touches (:func:`joints_moving`); the result's joint RMS over these alone is reported too.
     """
     demo_residual, _ = optimizer.evaluate(demo)
     optimizer.evaluate(optimizer.clip_to_limits(start))
     start_depth_mm = optimizer.penetration_mm()
+    started = time.process_time()
     result = optimizer.optimize(start)
     rng = rng if rng is not None else np.random.default_rng(0)
     for _ in range(hops):
@@ -213,4 +249,15 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     return TrialResult(*pose_error(hand, result.qpos, demo), residual=float(result.residual),
                        demo_residual=float(demo_residual), iterations=int(result.iterations),
                        start_moved=bool(moved[0] > 1.0 or moved[1] > 1.0 or moved[2] > 0.01),
-                       start_depth_mm=float(start_depth_mm), penetration_mm=float(result.penetration_mm))
+                       start_depth_mm=float(start_depth_mm), penetration_mm=float(result.penetration_mm),
+                       cpu_seconds=time.process_time() - started,
+                       touched_joints=0 if touched is None else int(np.count_nonzero(touched)),
+                       touched_joint_rms_rad=_masked_joint_rms(hand, result.qpos, demo, touched))
+
+
+def _masked_joint_rms(hand: Any, found: np.ndarray, truth: np.ndarray, mask: np.ndarray | None) -> float:
+    """RMS error (rad) over the joints of ``mask`` (J,), NaN without a mask or an empty one."""
+    if mask is None or not np.any(mask):
+        return float("nan")
+    error = (found[hand.joint_qpos_adr] - truth[hand.joint_qpos_adr])[np.asarray(mask, dtype=bool)]
+    return float(np.sqrt(np.mean(error ** 2)))

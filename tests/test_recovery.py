@@ -20,10 +20,13 @@ from pipeline.recovery import (
     Perturbation,
     contact_rich_demos,
     demo_contact_map,
+    joints_moving,
     links_touching,
     perturb,
     pose_error,
+    run_trial,
     thumb_touching_demos,
+    touched_links,
 )
 from pipeline.sample import sample_grasps
 from pipeline.tasks import ContactPoints, HandGeometry, Kinematics, SurfaceInsideTask
@@ -170,3 +173,50 @@ def test_links_touching_counts_the_links_of_the_demo_maps_attractive_points(mug,
     away = demos[:1].copy()
     away[0, hand.palm_qpos_adr + 2] += 0.1 + np.ptp(mug.mesh.bounds[:, 2])
     assert links_touching(mug, hand, away)[0] == 0
+
+
+@pytest.mark.parametrize("hand_name", ["human20", "allegro", "barrett"])
+def test_joints_moving_are_the_joints_that_move_the_touched_links(hand_name):
+    """A joint is marked exactly when turning it alone moves one of the given links (checked
+    with MuJoCo's kinematics, joint by joint, for random sets of one to three links)."""
+    import mujoco
+
+    hand = load_hand(hand_name)
+    model, data = hand.model, mujoco.MjData(hand.model)
+    rng = np.random.default_rng(0)
+    links = np.unique(model.jnt_bodyid[[j for j in range(model.njnt)
+                                        if model.jnt_qposadr[j] in set(hand.joint_qpos_adr)]])
+    base = hand.qpos(np.zeros(3), np.array([1.0, 0, 0, 0]),
+                     hand.joints_from_dofs(0.5 * (hand.dof_lower + hand.dof_upper)))
+    data.qpos[:] = base
+    mujoco.mj_kinematics(model, data)
+    before = data.xpos.copy(), data.xmat.copy()
+    for _ in range(5):
+        touched = rng.choice(links, size=rng.integers(1, 4), replace=False)
+        marked = joints_moving(hand, touched)
+        for k, adr in enumerate(hand.joint_qpos_adr):
+            data.qpos[:] = base
+            data.qpos[adr] += 0.1
+            mujoco.mj_kinematics(model, data)
+            moved = any(not (np.allclose(data.xpos[b], before[0][b]) and np.allclose(data.xmat[b], before[1][b]))
+                        for b in touched)
+            assert marked[k] == moved, (hand_name, model.body(int(touched[0])).name, k)
+        assert 0 < marked.sum() < len(marked) or hand_name == "barrett"
+
+
+def test_touched_links_and_a_trials_touched_joint_error(mug, barrett_demos):
+    """touched_links lists the links links_touching counts, and a trial reports the joint RMS
+    over the joints it is given: over all joints it is the trial's joint RMS."""
+    hand, demos = barrett_demos
+    links = touched_links(mug, hand, demos)
+    assert [len(b) for b in links] == list(links_touching(mug, hand, demos))
+    contact = ContactPoints.select(demo_contact_map(mug, hand, demos[0]), BAND, 0)
+    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, BAND), contact, mug.sdf, BAND)
+    start = perturb(hand, demos[0], np.random.default_rng(0), Perturbation().scaled(0.25, 0.25, 0.25))
+    every = run_trial(optimizer, hand, demos[0], start, touched=np.ones(len(hand.joint_qpos_adr), dtype=bool))
+    assert every.touched_joints == len(hand.joint_qpos_adr)
+    assert every.touched_joint_rms_rad == pytest.approx(every.joint_rms_rad, rel=1e-12)
+    assert every.cpu_seconds > 0.0
+    unasked = run_trial(optimizer, hand, demos[0], start)
+    assert unasked.touched_joints == 0 and np.isnan(unasked.touched_joint_rms_rad)
+    assert unasked.joint_rms_rad == every.joint_rms_rad
