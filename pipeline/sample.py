@@ -695,6 +695,26 @@ def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 
 _CELL_CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=float)
 
 
+def _cell_slack(coords: np.ndarray) -> np.ndarray:
+    """(N,) sum_c w_c |f - c| over the corners c of each point's cell, in cell units, for
+    (N, 3) grid coordinates (f: the position in the cell, w_c: the trilinear weights).
+
+    The compiled ``sample_kernels.cell_slack`` and this numpy pass do the same arithmetic in
+    the same order (each weight x, y, z in turn; squared offsets summed x, y, z: not einsum,
+    whose summation order depends on the build's vector width), so both are bitwise equal.
+    """
+    if sample_kernels.AVAILABLE:
+        return sample_kernels.cell_slack(np.ascontiguousarray(coords, dtype=np.float64))
+    fraction = coords - np.floor(coords)
+    slack = np.zeros(len(coords))
+    for corner in _CELL_CORNERS:
+        factor = np.where(corner, fraction, 1.0 - fraction)
+        offset = fraction - corner
+        squared = offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1] + offset[:, 2] * offset[:, 2]
+        slack += factor[:, 0] * factor[:, 1] * factor[:, 2] * np.sqrt(squared)
+    return slack
+
+
 class GridQuery:
     """The object's ``ObjectSDF`` with its grid part evaluated by scipy.ndimage's arithmetic.
 
@@ -753,11 +773,7 @@ class GridQuery:
         """
         u = (points - self.origin) / self.spacing
         dist = _trilinear(self.values, u, "constant", far)
-        fraction = u - np.floor(u)
-        slack = np.zeros(len(points))
-        for corner in _CELL_CORNERS:
-            weight = np.prod(np.where(corner, fraction, 1.0 - fraction), axis=1)
-            slack += weight * np.sqrt(np.einsum("ij,ij->i", fraction - corner, fraction - corner))
+        slack = _cell_slack(u)
         band = np.abs(dist) < self.band
         # float32 node values round by ~1e-8 m: 1 um covers it.
         unproven = band | (dist - self.spacing * slack - 1e-6 < need)

@@ -18,8 +18,42 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "forward_kinematics", "grid_distance", "posed_group_points",
+__all__ = ["AVAILABLE", "cell_slack", "forward_kinematics", "grid_distance", "posed_group_points",
            "scatter_extreme"]
+
+
+@_compile
+def cell_slack(coords):
+    """sum_c w_c |f - c| over the 8 corners c of each point's grid cell, in cell units.
+
+    f is the point's position in its cell (``coords - floor(coords)``), w_c the corner's
+    trilinear weight: ``GridQuery.proven_distance``'s Lipschitz slack, with its numpy
+    arithmetic in the same order (corners in ``_CELL_CORNERS`` order, each weight the product
+    of its x, y, z factors in turn, the squared offsets summed x, y, z), so the answers are
+    bitwise the same (tests/test_sample.py compares them).
+
+    Args:
+        coords: (N, 3) grid coordinates ((point - origin) / spacing).
+
+    Returns:
+        (N,) slack in cell units.
+    """
+    n = coords.shape[0]
+    slack = np.zeros(n)
+    for i in range(n):
+        fx = coords[i, 0] - math.floor(coords[i, 0])
+        fy = coords[i, 1] - math.floor(coords[i, 1])
+        fz = coords[i, 2] - math.floor(coords[i, 2])
+        total = 0.0
+        for corner in range(8):
+            a, b, c = corner >> 2 & 1, corner >> 1 & 1, corner & 1
+            wx = fx if a else 1.0 - fx
+            wy = fy if b else 1.0 - fy
+            wz = fz if c else 1.0 - fz
+            dx, dy, dz = fx - a, fy - b, fz - c
+            total += wx * wy * wz * math.sqrt(dx * dx + dy * dy + dz * dz)
+        slack[i] = total
+    return slack
 
 
 @_compile

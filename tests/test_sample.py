@@ -212,6 +212,28 @@ def test_proven_distance_never_passes_a_point_the_grid_overestimates(prepared):
     assert beyond.sum() > 1000 and np.array_equal(checked[beyond], interpolated[beyond])
 
 
+def test_compiled_cell_slack_is_bitwise_the_numpy_pass(monkeypatch):
+    """The proof's slack sum_c w_c |f - c|: the compiled pass gives the numpy pass's bits on
+    random points, nodes and faces; it is 0 on a node, sqrt(3)/2 at a cell's centre, and
+    its definition (the corner sum written out) to 1e-15 elsewhere."""
+    from pipeline import sample_kernels
+    from pipeline.sample import _cell_slack
+
+    rng = np.random.default_rng(5)
+    coords = rng.uniform(-3.0, 60.0, size=(200_000, 3))
+    coords[:2000] = np.round(coords[:2000])
+    compiled = _cell_slack(coords)
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    assert np.array_equal(_cell_slack(coords), compiled)
+    assert np.all(compiled[:2000] == 0.0)
+    assert _cell_slack(np.array([[3.5, 7.5, 0.5]]))[0] == pytest.approx(np.sqrt(3.0) / 2.0, abs=1e-15)
+    f = coords[2000:2100] - np.floor(coords[2000:2100])
+    corners = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
+    weights = np.prod(np.where(corners[None], f[:, None], 1.0 - f[:, None]), axis=2)  # (100, 8)
+    distances = np.linalg.norm(f[:, None] - corners[None], axis=2)
+    assert np.allclose(compiled[2000:2100], (weights * distances).sum(axis=1), rtol=0, atol=1e-15)
+
+
 @pytest.mark.parametrize("mode", ["constant", "nearest"])
 def test_compiled_trilinear_is_bitwise_scipy(prepared, mode):
     """The sampler's compiled grid interpolation gives scipy's map_coordinates bits, inside the
