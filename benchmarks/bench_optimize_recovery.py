@@ -37,7 +37,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import markdown_table, write_report
-from pipeline.recovery import OUTCOMES, Perturbation, RecoveryCriterion, TrialResult
+from pipeline.recovery import (
+    HOP_KICK,
+    OUTCOMES,
+    Perturbation,
+    RecoveryCriterion,
+    TrialResult,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 OBJECT = "mug"
@@ -65,16 +71,14 @@ narrower band pins the parts closer but gives fewer attractive points; a wider o
 points but a wider set of poses of zero L."""
 ISSUE = Perturbation()
 HOPS = 16
-KICK = ISSUE.scaled(0.5, 0.5, 0.5)
-"""A basin hop's kick (``run_trial``'s default): half the issue's perturbation."""
 PALM_KICK = ISSUE.scaled(0.5, 0.5, 0.0)
 """A basin hop's kick that leaves the joints alone."""
 DENSITY_ROWS = {
-    "map of 2048 points, drive-out": (2048, 0, KICK),
-    "map of 4096 points, drive-out": (4096, 0, KICK),
-    "map of 8192 points, drive-out": (8192, 0, KICK),
-    "map of 16384 points, drive-out": (16384, 0, KICK),
-    f"map of 8192 points, drive-out, {HOPS} basin hops": (8192, HOPS, KICK),
+    "map of 2048 points, drive-out": (2048, 0, HOP_KICK),
+    "map of 4096 points, drive-out": (4096, 0, HOP_KICK),
+    "map of 8192 points, drive-out": (8192, 0, HOP_KICK),
+    "map of 16384 points, drive-out": (16384, 0, HOP_KICK),
+    f"map of 8192 points, drive-out, {HOPS} basin hops": (8192, HOPS, HOP_KICK),
     f"map of 8192 points, drive-out, {HOPS} palm-only basin hops": (8192, HOPS, PALM_KICK),
 }
 """The density sweep (issue-size starts, 5 mm band, drive-out): name -> (contact map
@@ -91,6 +95,11 @@ PERTURBATIONS = {
 }
 """Start sizes: (perturbation, basin hops after the first optimization)."""
 ISSUE_KIND = next(iter(PERTURBATIONS))
+TOUCHED_ROWS = ((BAND_VARIANT, ISSUE_KIND),
+                *((name, "density") for name, (points, hops, _) in DENSITY_ROWS.items()
+                  if points == max(p for p, _, _ in DENSITY_ROWS.values()) or hops))
+"""(variant, start kind) of the issue-size rows whose joint errors are split into the joints
+the demo map touches and the others: the default map, the densest one and the hops."""
 RICH_KIND = "issue-size, demos touching the most links"
 CRITERION = RecoveryCriterion()
 BOUND_MM = 2.0
@@ -151,8 +160,10 @@ def trial(task: tuple) -> TrialResult | None:
     except ContactMapError:
         return None  # no surface point within the band of the demonstrating hand
     optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_map, params, 0), obj.sdf, params)
-    touched = joints_moving(hand, touched_links(obj, hand, demo[None], contact_params)[0])
-    kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else KICK
+    # Only the variants whose joint errors are split need the touched links.
+    touched = (joints_moving(hand, touched_links(obj, hand, demo[None], contact_params)[0])
+               if variant in {name for name, _ in TOUCHED_ROWS} else None)
+    kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else HOP_KICK
     return run_trial(optimizer, hand, demo, start, hops=hops, kick=kick, rng=np.random.default_rng(1),
                      touched=touched)
 
@@ -251,12 +262,8 @@ def main() -> None:
     for hand_name, name in itertools.product(HANDS, DENSITY_ROWS):
         seconds = [res.cpu_seconds for res, k in zip(results, kinds) if k == (hand_name, "density", name) and res]
         density_rows.append(row(hand_name, name, "density", ISSUE_KIND) + [float(np.median(seconds))])
-    # The issue-size rows whose joint errors are split into the joints the map touches and the others.
-    touched_variants = ((BAND_VARIANT, ISSUE_KIND), ("map of 16384 points, drive-out", "density"),
-                        (f"map of 8192 points, drive-out, {HOPS} basin hops", "density"),
-                        (f"map of 8192 points, drive-out, {HOPS} palm-only basin hops", "density"))
     touched_rows = []
-    for hand_name, (variant, kind) in itertools.product(HANDS, touched_variants):
+    for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
         r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant) and res]
         palm = [res.palm_mm < CRITERION.palm_mm and res.angle_deg < CRITERION.angle_deg for res in r]
         joints = len(load_hand(hand_name).joint_qpos_adr)

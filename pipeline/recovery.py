@@ -116,6 +116,9 @@ class TrialResult:
 
 OUTCOMES = ("recovered", "stuck", "local minimum", "other optimum")
 
+HOP_KICK = Perturbation().scaled(0.5, 0.5, 0.5)
+"""A basin hop's default kick (:func:`run_trial`): half the issue's perturbation."""
+
 
 def pose_error(hand: Any, found: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
     """(palm error mm, palm angle deg, joint RMS rad) between two configurations (nq,)."""
@@ -221,7 +224,7 @@ def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tup
 
 
 def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,
-              kick: Perturbation = Perturbation().scaled(0.5, 0.5, 0.5),
+              kick: Perturbation = HOP_KICK,
               rng: np.random.Generator | None = None, touched: np.ndarray | None = None) -> TrialResult:
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
     demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
