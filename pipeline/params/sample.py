@@ -133,11 +133,12 @@ class SampleParams:
     """A link this close to the object counts as touching it (issue: parts within 5 mm). The
     final check measures hand points every ``dense_point_spacing_m``, which can only
     overestimate a link's distance."""
-    penetration_backoffs: int = 8
+    penetration_backoffs: int = 2
     """A grasp whose finger link the final check cannot show within ``max_penetration_m``
     opens the closing DOFs nearest to that link by ``penetration_backoff_rad``, at most this
-    many times (auto-close measures coarser points than the final check); still too deep:
-    rejected."""
+    many times (the final check's cells see thin walls between auto-close's points); still
+    too deep: rejected. Few rescue a grasp: with 8, 95 % of the grasps re-checked were still
+    too deep (wine glass x human20), and the re-checks took 36 % of the stage's time."""
     penetration_backoff_rad: float = 0.03
     """Opening step of one penetration back-off, radians (metres for slides)."""
     self_collision_retries: int = 4
@@ -147,8 +148,12 @@ class SampleParams:
     # --- hand surface points (penetration and contact checks) ---
     coarse_point_spacing_m: float = 0.02
     """Spacing of the hand surface points used in every annealing step (speed)."""
-    close_point_spacing_m: float = 0.01
-    """Spacing of the points on the closing links checked in every auto-close iteration."""
+    close_point_spacing_m: float = 0.005
+    """Spacing of the points on the closing links checked in every auto-close iteration: the
+    final check's ``dense_point_spacing_m``, so that a link closing onto a thin wall (a wine
+    glass, a knife's blade) stops where the final check will measure it. With 1 cm points,
+    links passed through such walls between their points; on the bundled objects those grasps
+    were 0.5-0.8 mm deep on average (0.1-0.3 mm now) and the back-offs could rescue few."""
     dense_point_spacing_m: float = 0.005
     """Side of the cells of the hand geoms' surfaces in the final penetration check, metres;
     their samples are the dense hand points (which also measure which links touch)."""
