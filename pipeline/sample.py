@@ -34,6 +34,7 @@ import itertools
 import logging
 import math
 import time
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -526,12 +527,24 @@ class PointCover:
     tree: Any
     cache: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
+    CELL_LIST_SIDE_M: typing.ClassVar[float] = 0.01
+    """Side of the cubes of :meth:`cell_lists`: about the radius of the hand geoms' covering
+    balls, so that a ball query opens a few cubes of a few dozen points each."""
+
     @classmethod
     def of_mesh(cls, mesh: Any, spacing: float) -> "PointCover":
         from scipy.spatial import cKDTree
 
         points, radius = mesh_lattice_points(mesh, spacing)
         return cls(points, radius, cKDTree(points))
+
+    def cell_lists(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+        """The points sorted into cubes of ``CELL_LIST_SIDE_M`` (``sample_kernels.cell_lists``):
+        order, cell_start, origin, side, shape; made once and kept."""
+        if "cells" not in self.cache:
+            order, start, origin, shape = sample_kernels.cell_lists(self.points, self.CELL_LIST_SIDE_M)
+            self.cache["cells"] = (order, start, origin, self.CELL_LIST_SIDE_M, shape)
+        return self.cache["cells"]
 
     def refine(self, finer: "PointCover", rows: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The finer points around some of these points, per row (here grasp x geom).
@@ -1445,20 +1458,12 @@ class GraspSampler:
                       else np.flatnonzero(bodies[:, body[ball_geom]]))
         queried = candidates[self._distance_lower_bound(centres.reshape(-1, 3)[candidates], exact_band=False)
                              < reach[candidates] + self.clearance_cap]
-        # Unsorted hits: the (row, point) pairs are sorted and made unique below anyway.
-        hits = cover.tree.query_ball_point(centres.reshape(-1, 3)[queried], reach[queried], return_sorted=False)
-        sizes = np.fromiter((len(h) for h in hits), dtype=int, count=len(hits))
         ball_row = (queried // len(balls)) * count + ball_geom[queried % len(balls)]  # grasp * G + geom
-        rows = np.repeat(ball_row, sizes)
-        index = np.fromiter(itertools.chain.from_iterable(hits), dtype=int, count=int(sizes.sum()))
         flat_pos, flat_mat = geom_pos.reshape(-1, 3), geom_mat.reshape(-1, 3, 3)
         # Outside a geom's local bounding box grown by the margin: farther than the margin.
-        # Each ball's hits share its geom's pose: repeated per ball, cheaper than gathered per hit.
-        local = np.einsum("pji,pj->pi", np.repeat(flat_mat[ball_row], sizes, axis=0),
-                          cover.points[index] - np.repeat(flat_pos[ball_row], sizes, axis=0))
-        half = np.repeat(self.geom_half_extent[columns][ball_geom[queried % len(balls)]] + margin, sizes, axis=0)
-        near = np.all(np.abs(local) <= half, axis=1)
-        rows, index = rows[near], index[near]
+        half = self.geom_half_extent[columns][ball_geom[queried % len(balls)]] + margin
+        rows, index = _ball_box_hits(cover, centres.reshape(-1, 3)[queried], reach[queried], ball_row, half,
+                                     flat_pos, flat_mat)
         if rows.size:  # overlapping balls find some points twice
             key = _unique_integers(rows.astype(np.int64) * len(cover.points) + index)
             rows, index = key // len(cover.points), key % len(cover.points)
@@ -1489,6 +1494,25 @@ class GraspSampler:
         fixed = ~self.body_drives.any(axis=1)  # (nb,)
         xpos, xmat = self.kin.forward(palm_pos, palm_mat, self.hand.joints_from_dofs(dofs))
         return self.penetration_check(xpos, xmat, fixed, certify=False)[1].any(axis=1)
+
+
+def _ball_box_hits(cover: PointCover, centres: np.ndarray, reach: np.ndarray, rows: np.ndarray, half: np.ndarray,
+                   flat_pos: np.ndarray, flat_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, point) pairs of ``cover``'s points within a ball (centres (Q, 3), reach (Q,))
+    and within its geom's box (half extents (Q, 3), in the frame of geom ``rows`` (Q,) of
+    ``flat_pos`` (R, 3) / ``flat_mat`` (R, 3, 3)); repeats included, in no set order."""
+    if sample_kernels.AVAILABLE:
+        return sample_kernels.ball_box_hits(np.ascontiguousarray(centres), np.ascontiguousarray(reach),
+                                            rows.astype(np.int64), np.ascontiguousarray(half), flat_pos,
+                                            np.ascontiguousarray(flat_mat), cover.points, *cover.cell_lists())
+    hits = cover.tree.query_ball_point(centres, reach, return_sorted=False)
+    sizes = np.fromiter((len(h) for h in hits), dtype=int, count=len(hits))
+    index = np.fromiter(itertools.chain.from_iterable(hits), dtype=int, count=int(sizes.sum()))
+    # Each ball's hits share its geom's pose: repeated per ball, cheaper than gathered per hit.
+    local = np.einsum("pji,pj->pi", np.repeat(flat_mat[rows], sizes, axis=0),
+                      cover.points[index] - np.repeat(flat_pos[rows], sizes, axis=0))
+    near = np.all(np.abs(local) <= np.repeat(half, sizes, axis=0), axis=1)
+    return np.repeat(rows, sizes)[near], index[near]
 
 
 def _scatter(target: np.ndarray, rows: np.ndarray, cols: np.ndarray, values: np.ndarray, largest: bool) -> None:

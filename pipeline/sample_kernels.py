@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "cell_slack", "forward_kinematics", "grid_distance", "posed_group_points",
+__all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "forward_kinematics", "grid_distance", "posed_group_points",
            "scatter_extreme"]
 
 
@@ -224,3 +224,96 @@ def scatter_extreme(target, rows, cols, values, largest):
             target[r, c] = max(target[r, c], v)
         else:
             target[r, c] = min(target[r, c], v)
+
+
+@_compile
+def _ball_box_scan(i, centres, reach, rows, half, flat_pos, flat_mat, points, order, cell_start, origin, cell,
+                   shape, out_rows, out_index, at, fill):
+    """The points of ball i that lie in its geom's grown box (see :func:`ball_box_hits`):
+    counted, and written from ``at`` on when ``fill``; returns the count."""
+    cx, cy, cz, r = centres[i, 0], centres[i, 1], centres[i, 2], reach[i]
+    lo0 = max(math.floor((cx - r - origin[0]) / cell), 0)
+    lo1 = max(math.floor((cy - r - origin[1]) / cell), 0)
+    lo2 = max(math.floor((cz - r - origin[2]) / cell), 0)
+    hi0 = min(math.floor((cx + r - origin[0]) / cell), shape[0] - 1)
+    hi1 = min(math.floor((cy + r - origin[1]) / cell), shape[1] - 1)
+    hi2 = min(math.floor((cz + r - origin[2]) / cell), shape[2] - 1)
+    row = rows[i]
+    px, py, pz = flat_pos[row, 0], flat_pos[row, 1], flat_pos[row, 2]
+    found = 0
+    for a in range(lo0, hi0 + 1):
+        for b in range(lo1, hi1 + 1):
+            for c in range(lo2, hi2 + 1):
+                flat = (a * shape[1] + b) * shape[2] + c
+                for slot in range(cell_start[flat], cell_start[flat + 1]):
+                    j = order[slot]
+                    x, y, z = points[j, 0], points[j, 1], points[j, 2]
+                    if (x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2 > r * r:
+                        continue
+                    inside = True
+                    for k in range(3):
+                        local = (flat_mat[row, 0, k] * (x - px) + flat_mat[row, 1, k] * (y - py)
+                                 + flat_mat[row, 2, k] * (z - pz))
+                        if abs(local) > half[i, k]:
+                            inside = False
+                            break
+                    if inside:
+                        if fill:
+                            out_rows[at + found] = row
+                            out_index[at + found] = j
+                        found += 1
+    return found
+
+
+@_compile
+def ball_box_hits(centres, reach, rows, half, flat_pos, flat_mat, points, order, cell_start, origin, cell, shape):
+    """The (row, point) pairs of ``points`` within a ball and within its geom's box.
+
+    The compiled form of ``GraspSampler.object_certificate``'s search for the object points
+    near each geom: a KD-tree's ball query, then the test against the geom's local bounding
+    box grown by the margin, per hit (together 60 % of that check's time on the wine glass).
+    The points are found through a uniform grid of cells (:func:`cell_lists`).
+
+    Args:
+        centres: (Q, 3) ball centres, metres; reach: (Q,) their radii.
+        rows: (Q,) each ball's row into ``flat_pos`` / ``flat_mat`` (grasp x geom).
+        half: (Q, 3) half extents of each ball's geom box, grown by the margin.
+        flat_pos: (R, 3) and flat_mat: (R, 3, 3) geom poses.
+        points: (P, 3) the object points; order, cell_start, origin, cell, shape: their cell
+            lists from :func:`cell_lists`.
+
+    Returns:
+        hit_rows (H,) and hit_index (H,): one pair per (ball, point) hit, repeats included.
+    """
+    q = len(centres)
+    counts = np.zeros(q, dtype=np.int64)
+    empty = np.zeros(0, dtype=np.int64)
+    for i in range(q):
+        counts[i] = _ball_box_scan(i, centres, reach, rows, half, flat_pos, flat_mat, points, order, cell_start,
+                                   origin, cell, shape, empty, empty, 0, False)
+    total = 0
+    for i in range(q):
+        total += counts[i]
+    hit_rows = np.empty(total, dtype=np.int64)
+    hit_index = np.empty(total, dtype=np.int64)
+    at = 0
+    for i in range(q):
+        if counts[i]:
+            _ball_box_scan(i, centres, reach, rows, half, flat_pos, flat_mat, points, order, cell_start, origin,
+                           cell, shape, hit_rows, hit_index, at, True)
+            at += counts[i]
+    return hit_rows, hit_index
+
+
+def cell_lists(points: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(P, 3) points sorted into a uniform grid of cubes of side ``cell`` (metres) over their
+    bounding box: order (P,) point indices cell by cell, cell_start (C + 1,) each cell's first
+    slot in ``order``, origin (3,) and shape (3,) of the grid (for :func:`ball_box_hits`)."""
+    origin = points.min(axis=0)
+    shape = np.floor((points.max(axis=0) - origin) / cell).astype(np.int64) + 1
+    index = np.minimum(np.floor((points - origin) / cell).astype(np.int64), shape - 1)
+    flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
+    order = np.argsort(flat, kind="stable").astype(np.int64)
+    cell_start = np.zeros(int(np.prod(shape)) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(flat, minlength=int(np.prod(shape))), out=cell_start[1:])
+    return order, cell_start, origin, shape

@@ -137,6 +137,46 @@ def test_compiled_body_clearance_equals_the_numpy_pass(prepared, hand, monkeypat
 
 
 @pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_ball_box_search_finds_the_kd_tree_pairs(prepared, hand, monkeypatch):
+    """The object points near each geom -- within a ball and within the geom's grown box --
+    found through cell lists are the KD-tree's pairs, and the object certificate built on
+    them gives the same verdicts and depths, for hands near, touching and inside the object."""
+    from pipeline.sample import _ball_box_hits
+
+    sampler = GraspSampler(prepared, hand, SampleParams())
+    cover = sampler.object_covers[0]
+    rng = np.random.default_rng(8)
+    count = 400
+    centres = cover.points[rng.integers(0, len(cover.points), count)] + rng.normal(scale=0.01, size=(count, 3))
+    reach = rng.uniform(0.002, 0.03, count)
+    quat = rng.normal(size=(count, 4))
+    mats = np.empty((count, 9))
+    for i in range(count):
+        mujoco.mju_quat2Mat(mats[i], quat[i] / np.linalg.norm(quat[i]))
+    poses = centres + rng.normal(scale=0.005, size=(count, 3))
+    half = rng.uniform(0.002, 0.02, size=(count, 3))
+    rows = rng.permutation(count)  # balls and geom rows in different orders
+    args = (centres, reach, rows, half, poses, mats.reshape(-1, 3, 3))
+    compiled = _ball_box_hits(cover, *args)
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    reference = _ball_box_hits(cover, *args)
+    key = len(cover.points)
+    assert np.array_equal(np.sort(compiled[0] * key + compiled[1]), np.sort(reference[0] * key + reference[1]))
+    assert len(reference[0]) > count  # the balls find points, and the boxes drop some of them
+    assert len(reference[0]) < sum(len(h) for h in cover.tree.query_ball_point(centres, reach))
+
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", True)
+    palm = cover.points[rng.integers(0, len(cover.points), 64)] + rng.normal(scale=0.02, size=(64, 3))
+    dofs = rng.uniform(hand.dof_lower, hand.dof_upper, size=(64, len(hand.dof_names)))
+    xpos, xmat = sampler.kin.forward(palm, mats[:64].reshape(-1, 3, 3), hand.joints_from_dofs(dofs))
+    deep, depth = sampler.object_certificate(xpos, xmat)
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    ref_deep, ref_depth = sampler.object_certificate(xpos, xmat)
+    assert np.array_equal(deep, ref_deep) and np.array_equal(depth, ref_depth)
+    assert deep.any() and (~deep & (depth > 0)).any()
+
+
+@pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("largest", [True, False])
 def test_compiled_scatter_equals_numpy_ufunc_at(largest):
     """The penetration check's per-(grasp, body) extremes: repeated indices keep the extreme."""
