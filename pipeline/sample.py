@@ -704,6 +704,24 @@ def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 
     return dist
 
 
+def _trilinear_with_gradient(values: np.ndarray, gradients: list[np.ndarray], coords: np.ndarray,
+                             mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) :func:`_trilinear` of ``values`` and (N, 3) of the three ``gradients`` grids at the
+    same (N, 3) coordinates, bitwise; inside the grid in one compiled pass (the sampler's
+    energy asks for all four at every annealing step: 60 % of its query's time went to three
+    separate passes)."""
+    if not sample_kernels.AVAILABLE:
+        return _trilinear(values, coords, mode), np.stack([_trilinear(g, coords, mode) for g in gradients], axis=1)
+    coords = np.ascontiguousarray(coords, dtype=np.float64)
+    dist, grad, edge = sample_kernels.grid_distance_gradient(values, *gradients, coords)
+    if edge.any():
+        at = coords[edge].T
+        dist[edge] = ndimage.map_coordinates(values, at, order=1, mode=mode)
+        for axis, g in enumerate(gradients):
+            grad[edge, axis] = ndimage.map_coordinates(g, at, order=1, mode=mode)
+    return dist, grad
+
+
 # The 8 corners of a grid cell as offsets in cell units.
 _CELL_CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=float)
 
@@ -806,8 +824,7 @@ class GridQuery:
         u = (points - self.origin) / self.spacing
         clamped = np.clip(u, 0.0, self.upper_index)
         off = np.any(clamped != u, axis=1)
-        dist = _trilinear(self.values, clamped, "nearest")
-        grad = np.stack([_trilinear(g, clamped, "nearest") for g in self.gradients], axis=1)
+        dist, grad = _trilinear_with_gradient(self.values, self.gradients, clamped, "nearest")
         norm = np.linalg.norm(grad, axis=1)
         grad /= np.maximum(norm, 1e-12)[:, None]
         if off.any():

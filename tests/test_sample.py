@@ -292,6 +292,29 @@ def test_compiled_trilinear_is_bitwise_scipy(prepared, mode):
     assert np.array_equal(_trilinear(values, coords, mode, 0.25), expected)
 
 
+def test_compiled_distance_and_gradient_pass_is_bitwise_scipy(prepared, monkeypatch):
+    """Value and gradient grids interpolated in one compiled pass: each channel gives scipy's
+    bits (as four separate passes do), inside the grid, on nodes and faces and beyond them."""
+    from scipy import ndimage
+
+    from pipeline.sample import GridQuery, _trilinear_with_gradient
+
+    grid = GridQuery(prepared.sdf)
+    rng = np.random.default_rng(9)
+    shape = np.array(grid.values.shape)
+    coords = rng.uniform(-1.5, shape + 0.5, size=(100_000, 3))
+    coords[:2000] = np.round(coords[:2000])
+    coords[2000:2100] = shape - 1.0
+    dist, grad = _trilinear_with_gradient(grid.values, grid.gradients, coords, "nearest")
+    assert np.array_equal(dist, ndimage.map_coordinates(grid.values, coords.T, order=1, mode="nearest"))
+    for axis, channel in enumerate(grid.gradients):
+        assert np.array_equal(grad[:, axis], ndimage.map_coordinates(channel, coords.T, order=1, mode="nearest"))
+    assert np.abs(grad).max() > 0.5  # real gradients, not an empty grid
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    numpy_dist, numpy_grad = _trilinear_with_gradient(grid.values, grid.gradients, coords, "nearest")
+    assert np.array_equal(numpy_dist, dist) and np.array_equal(numpy_grad, grad)
+
+
 def test_contact_energy_is_graspit_definition(prepared):
     """Recomputed from MuJoCo site frames and ObjectSDF: mean(|d| mm + 50 (1 - cos))."""
     hand = load_hand("allegro")
