@@ -85,6 +85,12 @@ DENSITY_ROWS = {
 points, basin hops, their kick). The demo map is sampled with that many surface points,
 and the optimizer's subsampling caps (500 attractive, 2000 repulsive at the default 2048)
 are scaled with it. A denser map marks the demonstration's contact patches more finely."""
+RESTARTS = 16
+RESTART_ROWS = {f"map of 8192 points, drive-out, {RESTARTS} restarts": 8192}
+"""Restarts (issue-size starts, 5 mm band, drive-out): name -> contact map points. Besides
+the trial's start, ``RESTARTS`` starts drawn around it with the issue's perturbation (the
+demonstration lies within that of the start) are optimized, and the result of lowest L
+within the bound is kept (``run_trial(..., restarts=...)``)."""
 PERTURBATIONS = {
     "issue: 2 cm, 20 deg, 0.1 rad": (ISSUE, 0),
     f"issue, then {HOPS} basin hops": (ISSUE, HOPS),
@@ -118,8 +124,8 @@ def _variant(name: str) -> tuple[dict, object]:
 
     if name in VARIANTS:
         return VARIANTS[name], ContactParams()
-    if name in DENSITY_ROWS:
-        points = DENSITY_ROWS[name][0]
+    if name in DENSITY_ROWS or name in RESTART_ROWS:
+        points = DENSITY_ROWS[name][0] if name in DENSITY_ROWS else RESTART_ROWS[name]
         # The optimizer's subsampling caps grow with the map, so that it sees the denser map.
         scale = points / ContactParams().n_points
         defaults = OptimizeParams()
@@ -165,7 +171,7 @@ def trial(task: tuple) -> TrialResult | None:
                if variant in {name for name, _ in TOUCHED_ROWS} else None)
     kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else HOP_KICK
     return run_trial(optimizer, hand, demo, start, hops=hops, kick=kick, rng=np.random.default_rng(1),
-                     touched=touched)
+                     touched=touched, restarts=RESTARTS if variant in RESTART_ROWS else 0)
 
 
 def _band_sweep_verdict(band_rows: list[list]) -> str:
@@ -235,6 +241,9 @@ def main() -> None:
                         for name, (_, density_hops, _) in DENSITY_ROWS.items():
                             tasks.append((hand_name, str(tmp / "prepare"), demo, start, name, density_hops))
                             kinds.append((hand_name, "density", name))
+                        for name in RESTART_ROWS:
+                            tasks.append((hand_name, str(tmp / "prepare"), demo, start, name, 0))
+                            kinds.append((hand_name, "restarts", name))
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
@@ -262,6 +271,13 @@ def main() -> None:
     for hand_name, name in itertools.product(HANDS, DENSITY_ROWS):
         seconds = [res.cpu_seconds for res, k in zip(results, kinds) if k == (hand_name, "density", name) and res]
         density_rows.append(row(hand_name, name, "density", ISSUE_KIND) + [float(np.median(seconds))])
+    restart_rows = []
+    for hand_name, name in itertools.product(HANDS, RESTART_ROWS):
+        r = [res for res, k in zip(results, kinds) if k == (hand_name, "restarts", name) and res]
+        seconds = [res.cpu_seconds for res in r]
+        restart_rows.append(row(hand_name, name, "restarts", ISSUE_KIND)
+                            + [f"{100 * np.mean([res.any_start_met(CRITERION) for res in r]):.0f} %",
+                               float(np.median(seconds))])
     touched_rows = []
     for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
         r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant) and res]
@@ -322,6 +338,18 @@ again. The last column is the median CPU time of one trial (its optimization, ba
 included). {_density_verdict(density_rows)}
 
 {markdown_table(header + ["median CPU s per trial"], density_rows)}
+
+## Restarts around the start
+
+The same issue-size starts and demonstrations, the 8192-point map of the density rows, 5 mm
+band, drive-out on. Besides the trial's start, {RESTARTS} starts drawn around it with the
+issue's own perturbation (2 cm, 20 deg, 0.1 rad: the demonstration lies within that of the
+start) are optimized, and the result of lowest L within the 2 mm bound is kept. *Any start
+within*: the trials where the result of at least one of the {RESTARTS + 1} starts meets the
+criterion, whichever L picks: what a perfect choice among these local optima would reach.
+Compare the "map of 8192 points, drive-out" rows above.
+
+{markdown_table(header + ["any start within", "median CPU s per trial"], restart_rows)}
 
 ## Joints the map touches
 

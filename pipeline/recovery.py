@@ -86,6 +86,9 @@ class TrialResult:
             ``touched``; 0 where not asked for).
         touched_joint_rms_rad: joint RMS error over those joints, radians; NaN where not
             asked for or none.
+        start_errors: (palm mm, angle deg, joint RMS rad) of the result of every start
+            that ``run_trial``'s restarts optimized (the given start first); empty without
+            restarts. The result above is the one of lowest L among them.
     """
 
     palm_mm: float
@@ -100,6 +103,12 @@ class TrialResult:
     cpu_seconds: float = 0.0
     touched_joints: int = 0
     touched_joint_rms_rad: float = float("nan")
+    start_errors: tuple[tuple[float, float, float], ...] = ()
+
+    def any_start_met(self, criterion: RecoveryCriterion) -> bool:
+        """True if the result of one of the restarts' starts meets ``criterion``, whichever
+        L chose (what a perfect choice among them would reach)."""
+        return any(criterion.met(*errors) for errors in self.start_errors)
 
     def outcome(self, criterion: RecoveryCriterion) -> str:
         """'recovered', 'stuck' (never left the start), 'local minimum' (L above ten times
@@ -225,9 +234,15 @@ def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tup
 
 def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,
               kick: Perturbation = HOP_KICK,
-              rng: np.random.Generator | None = None, touched: np.ndarray | None = None) -> TrialResult:
+              rng: np.random.Generator | None = None, touched: np.ndarray | None = None,
+              restarts: int = 0, spread: Perturbation = Perturbation()) -> TrialResult:
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
     demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
+
+    With ``restarts`` > 0 it also optimizes from that many starts drawn around ``start``
+    with ``spread`` (the issue's perturbation by default: the demonstration lies within it
+    of the start) and keeps the result of lowest L within the 2 mm penetration bound;
+    ``TrialResult.start_errors`` holds every start's result.
 
     With ``hops`` > 0 the search goes on by basin hopping: the best grasp so far is kicked
     by ``kick`` (drawn with ``rng``) and optimized again, ``hops`` times, keeping a result
@@ -244,6 +259,12 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     started = time.process_time()
     result = optimizer.optimize(start)
     rng = rng if rng is not None else np.random.default_rng(0)
+    start_errors = []
+    if restarts:
+        results = [result] + [optimizer.optimize(perturb(hand, start, rng, spread)) for _ in range(restarts)]
+        start_errors = [pose_error(hand, r.qpos, demo) for r in results]
+        within = [r for r in results if r.penetration_mm <= 1e3 * optimizer.params.max_penetration_m] or results
+        result = min(within, key=lambda r: r.residual)
     for _ in range(hops):
         hop = optimizer.optimize(perturb(hand, result.qpos, rng, kick))
         if hop.residual < result.residual and hop.penetration_mm <= 1e3 * optimizer.params.max_penetration_m:
@@ -255,7 +276,8 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
                        start_depth_mm=float(start_depth_mm), penetration_mm=float(result.penetration_mm),
                        cpu_seconds=time.process_time() - started,
                        touched_joints=0 if touched is None else int(np.count_nonzero(touched)),
-                       touched_joint_rms_rad=_masked_joint_rms(hand, result.qpos, demo, touched))
+                       touched_joint_rms_rad=_masked_joint_rms(hand, result.qpos, demo, touched),
+                       start_errors=tuple(start_errors))
 
 
 def _masked_joint_rms(hand: Any, found: np.ndarray, truth: np.ndarray, mask: np.ndarray | None) -> float:

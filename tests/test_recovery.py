@@ -18,6 +18,7 @@ from pipeline.optimize import GraspOptimizer, grasp_qpos
 from pipeline.params import OptimizeParams, PrepareParams, SampleParams
 from pipeline.recovery import (
     Perturbation,
+    RecoveryCriterion,
     contact_rich_demos,
     demo_contact_map,
     joints_moving,
@@ -220,3 +221,26 @@ def test_touched_links_and_a_trials_touched_joint_error(mug, barrett_demos):
     unasked = run_trial(optimizer, hand, demos[0], start)
     assert unasked.touched_joints == 0 and np.isnan(unasked.touched_joint_rms_rad)
     assert unasked.joint_rms_rad == every.joint_rms_rad
+
+
+def test_restarts_keep_the_lowest_residual_of_their_starts(mug, barrett_demos):
+    """Restarts around an issue-size start: every start's result is reported, the first is
+    the plain trial's, and the kept one is among them with the lowest L within the bound
+    (never above the plain trial's L when that one is within the bound)."""
+    hand, demos = barrett_demos
+    geometry = HandGeometry.from_hand(hand, BAND)
+    rng = np.random.default_rng(3)
+    for demo in demos[:3]:
+        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
+        optimizer = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+        start = perturb(hand, demo, rng, Perturbation())
+        plain = run_trial(optimizer, hand, demo, start)
+        multi = run_trial(optimizer, hand, demo, start, restarts=4, rng=np.random.default_rng(5))
+        plain_errors = (plain.palm_mm, plain.angle_deg, plain.joint_rms_rad)
+        assert plain.start_errors == () and len(multi.start_errors) == 5
+        assert multi.start_errors[0] == plain_errors
+        assert (multi.palm_mm, multi.angle_deg, multi.joint_rms_rad) in multi.start_errors
+        assert len(set(multi.start_errors)) > 1  # the restarts start elsewhere
+        if plain.penetration_mm <= 2.0:
+            assert multi.penetration_mm <= 2.0 and multi.residual <= plain.residual
+        assert multi.any_start_met(RecoveryCriterion()) >= RecoveryCriterion().met(*plain_errors)
