@@ -713,7 +713,8 @@ def _trilinear_with_gradient(values: np.ndarray, gradients: list[np.ndarray], co
     if not sample_kernels.AVAILABLE:
         return _trilinear(values, coords, mode), np.stack([_trilinear(g, coords, mode) for g in gradients], axis=1)
     coords = np.ascontiguousarray(coords, dtype=np.float64)
-    dist, grad, edge = sample_kernels.grid_distance_gradient(values, *gradients, coords)
+    channels, edge = sample_kernels.grid_channels((values, *gradients), coords)
+    dist, grad = channels[:, 0].copy(), channels[:, 1:].copy()
     if edge.any():
         at = coords[edge].T
         dist[edge] = ndimage.map_coordinates(values, at, order=1, mode=mode)

@@ -18,8 +18,8 @@ import numpy as np
 
 from pipeline.kernels import AVAILABLE, _compile
 
-__all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "forward_kinematics", "grid_distance",
-           "grid_distance_gradient", "posed_group_points",
+__all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "forward_kinematics", "grid_channels",
+           "grid_distance", "posed_group_points",
            "scatter_extreme"]
 
 
@@ -58,21 +58,23 @@ def cell_slack(coords):
 
 
 @_compile
-def grid_distance(values, coords):
-    """Trilinear interpolation of a 3-D grid at grid coordinates, scipy's order-1 arithmetic.
+def grid_channels(grids, coords):
+    """Trilinear interpolation of grids of one shape at grid coordinates, scipy's order-1
+    arithmetic for each: the cell's weights are found once per point for all of them (the
+    sampler's energy reads the distance and its three gradient channels at every step).
 
     Args:
-        values: (nx, ny, nz) float64 node values.
+        grids: tuple of C (nx, ny, nz) float64 grids.
         coords: (N, 3) grid coordinates ((point - origin) / spacing).
 
     Returns:
-        dist (N,) interpolated values, and edge (N,) bool: True where a point is not strictly
-        inside the grid's cells (0 <= coordinate < n - 1 on every axis); there ``dist`` is
+        values (N, C) interpolated, and edge (N,) bool: True where a point is not strictly
+        inside the grid's cells (0 <= coordinate < n - 1 on every axis); there ``values`` is
         not set and the caller asks scipy.
     """
     n = coords.shape[0]
-    nx, ny, nz = values.shape
-    dist = np.empty(n)
+    nx, ny, nz = grids[0].shape
+    out = np.empty((n, len(grids)))
     edge = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         cx, cy, cz = coords[i, 0], coords[i, 1], coords[i, 2]
@@ -84,64 +86,25 @@ def grid_distance(values, coords):
         tx, ty, tz = cx - fx, cy - fy, cz - fz
         wx0, wy0, wz0 = 1.0 - tx, 1.0 - ty, 1.0 - tz
         wx1, wy1, wz1 = 1.0 - wx0, 1.0 - wy0, 1.0 - wz0
-        total = 0.0
-        for a in range(2):
-            wx = wx0 if a == 0 else wx1
-            for b in range(2):
-                wy = wy0 if b == 0 else wy1
-                for c in range(2):
-                    wz = wz0 if c == 0 else wz1
-                    total += values[ix + a, iy + b, iz + c] * wx * wy * wz
-        dist[i] = total
-    return dist, edge
+        for channel in range(len(grids)):
+            values = grids[channel]
+            total = 0.0
+            for a in range(2):
+                wx = wx0 if a == 0 else wx1
+                for b in range(2):
+                    wy = wy0 if b == 0 else wy1
+                    for c in range(2):
+                        wz = wz0 if c == 0 else wz1
+                        total += values[ix + a, iy + b, iz + c] * wx * wy * wz
+            out[i, channel] = total
+    return out, edge
 
 
 @_compile
-def grid_distance_gradient(values, gx, gy, gz, coords):
-    """:func:`grid_distance` of the node values and of the three gradient grids at the same
-    points, in one pass (the weights found once): each channel with grid_distance's
-    arithmetic, so each is bitwise what four calls would give.
-
-    Args:
-        values, gx, gy, gz: (nx, ny, nz) float64 grids of the same shape.
-        coords: (N, 3) grid coordinates.
-
-    Returns:
-        dist (N,), grad (N, 3) and edge (N,) bool as in :func:`grid_distance` (rows not set
-        where ``edge``).
-    """
-    n = coords.shape[0]
-    nx, ny, nz = values.shape
-    dist = np.empty(n)
-    grad = np.empty((n, 3))
-    edge = np.zeros(n, dtype=np.bool_)
-    for i in range(n):
-        cx, cy, cz = coords[i, 0], coords[i, 1], coords[i, 2]
-        if not (cx >= 0.0 and cy >= 0.0 and cz >= 0.0 and cx < nx - 1 and cy < ny - 1 and cz < nz - 1):
-            edge[i] = True
-            continue
-        fx, fy, fz = math.floor(cx), math.floor(cy), math.floor(cz)
-        ix, iy, iz = int(fx), int(fy), int(fz)
-        tx, ty, tz = cx - fx, cy - fy, cz - fz
-        wx0, wy0, wz0 = 1.0 - tx, 1.0 - ty, 1.0 - tz
-        wx1, wy1, wz1 = 1.0 - wx0, 1.0 - wy0, 1.0 - wz0
-        t0 = 0.0
-        t1 = 0.0
-        t2 = 0.0
-        t3 = 0.0
-        for a in range(2):
-            wx = wx0 if a == 0 else wx1
-            for b in range(2):
-                wy = wy0 if b == 0 else wy1
-                for c in range(2):
-                    wz = wz0 if c == 0 else wz1
-                    t0 += values[ix + a, iy + b, iz + c] * wx * wy * wz
-                    t1 += gx[ix + a, iy + b, iz + c] * wx * wy * wz
-                    t2 += gy[ix + a, iy + b, iz + c] * wx * wy * wz
-                    t3 += gz[ix + a, iy + b, iz + c] * wx * wy * wz
-        dist[i] = t0
-        grad[i, 0], grad[i, 1], grad[i, 2] = t1, t2, t3
-    return dist, grad, edge
+def grid_distance(values, coords):
+    """:func:`grid_channels` of one (nx, ny, nz) grid: dist (N,) and edge (N,)."""
+    out, edge = grid_channels((values,), coords)
+    return out[:, 0].copy(), edge
 
 
 @_compile
