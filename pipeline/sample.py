@@ -687,40 +687,34 @@ class HandPoints:
 
 
 def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 0.0) -> np.ndarray:
-    """``ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)``, bitwise.
+    """``ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)``, bitwise
+    (:func:`_trilinear_channels` of the one grid)."""
+    return _trilinear_channels((values,), coords, mode, cval)[:, 0]
+
+
+def _trilinear_channels(grids: tuple[np.ndarray, ...], coords: np.ndarray, mode: str,
+                        cval: float = 0.0) -> np.ndarray:
+    """(N, C) ``ndimage.map_coordinates(grid, coords.T, order=1, mode=mode, cval=cval)`` of each
+    of C grids of one shape, bitwise.
 
     Points strictly inside the grid's cells go to the compiled kernel (the same arithmetic,
-    several times faster); the others -- on or beyond a face, where the mode decides -- to scipy.
+    several times faster, the cell's weights found once for all grids: the sampler's energy
+    reads the distance and its three gradient channels at every annealing step); the others
+    -- on or beyond a face, where the mode decides -- to scipy.
 
     Args:
-        values: (nx, ny, nz) float64 C-contiguous grid.
+        grids: C (nx, ny, nz) float64 C-contiguous grids.
         coords: (N, 3) grid coordinates.
     """
     if not sample_kernels.AVAILABLE:
-        return ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)
-    dist, edge = sample_kernels.grid_distance(values, np.ascontiguousarray(coords))
-    if edge.any():
-        dist[edge] = ndimage.map_coordinates(values, coords[edge].T, order=1, mode=mode, cval=cval)
-    return dist
-
-
-def _trilinear_with_gradient(values: np.ndarray, gradients: list[np.ndarray], coords: np.ndarray,
-                             mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) :func:`_trilinear` of ``values`` and (N, 3) of the three ``gradients`` grids at the
-    same (N, 3) coordinates, bitwise; inside the grid in one compiled pass (the sampler's
-    energy asks for all four at every annealing step: 60 % of its query's time went to three
-    separate passes)."""
-    if not sample_kernels.AVAILABLE:
-        return _trilinear(values, coords, mode), np.stack([_trilinear(g, coords, mode) for g in gradients], axis=1)
+        return np.stack([ndimage.map_coordinates(g, coords.T, order=1, mode=mode, cval=cval) for g in grids], axis=1)
     coords = np.ascontiguousarray(coords, dtype=np.float64)
-    channels, edge = sample_kernels.grid_channels((values, *gradients), coords)
-    dist, grad = channels[:, 0].copy(), channels[:, 1:].copy()
+    values, edge = sample_kernels.grid_channels(tuple(grids), coords)
     if edge.any():
         at = coords[edge].T
-        dist[edge] = ndimage.map_coordinates(values, at, order=1, mode=mode)
-        for axis, g in enumerate(gradients):
-            grad[edge, axis] = ndimage.map_coordinates(g, at, order=1, mode=mode)
-    return dist, grad
+        for channel, g in enumerate(grids):
+            values[edge, channel] = ndimage.map_coordinates(g, at, order=1, mode=mode, cval=cval)
+    return values
 
 
 # The 8 corners of a grid cell as offsets in cell units.
@@ -825,7 +819,8 @@ class GridQuery:
         u = (points - self.origin) / self.spacing
         clamped = np.clip(u, 0.0, self.upper_index)
         off = np.any(clamped != u, axis=1)
-        dist, grad = _trilinear_with_gradient(self.values, self.gradients, clamped, "nearest")
+        channels = _trilinear_channels((self.values, *self.gradients), clamped, "nearest")
+        dist, grad = channels[:, 0], channels[:, 1:]
         norm = np.linalg.norm(grad, axis=1)
         grad /= np.maximum(norm, 1e-12)[:, None]
         if off.any():

@@ -2,7 +2,7 @@
 
 The sampler reads the object's distance grid tens of millions of times per run. scipy's
 ``ndimage.map_coordinates`` (order 1) is general (any order, mode and rank) and pays for it
-per point; :func:`grid_distance` evaluates the same trilinear interpolation for the points
+per point; :func:`grid_channels` evaluates the same trilinear interpolation for the points
 well inside the grid with the same arithmetic in the same order -- weights ``1 - f`` and
 ``1 - (1 - f)`` (scipy's spline weights for order 1), each corner's value multiplied by its
 x, y, z weights in turn and summed from 0.0 in scipy's corner order -- so the answers are
@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.kernels import AVAILABLE, _compile
 
 __all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "forward_kinematics", "grid_channels",
-           "grid_distance", "posed_group_points",
+           "posed_group_points",
            "scatter_extreme"]
 
 
@@ -98,13 +98,6 @@ def grid_channels(grids, coords):
                         total += values[ix + a, iy + b, iz + c] * wx * wy * wz
             out[i, channel] = total
     return out, edge
-
-
-@_compile
-def grid_distance(values, coords):
-    """:func:`grid_channels` of one (nx, ny, nz) grid: dist (N,) and edge (N,)."""
-    out, edge = grid_channels((values,), coords)
-    return out[:, 0].copy(), edge
 
 
 @_compile
