@@ -168,7 +168,7 @@ def main() -> None:
         obj = PreparedObject.load(tmp / "prepare")
         started = time.perf_counter()
         sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
-                                            max_rounds=1)
+                                            max_approach_points=APPROACH_POINTS)
         D = sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0)
         sample_seconds = time.perf_counter() - started
         contact_maps = {intent: build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,

@@ -216,7 +216,7 @@ def main() -> None:
         tasks, kinds, links = [], [], {}
         for hand_name in HANDS:
             hand = load_hand(hand_name)
-            sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_rounds=1)
+            sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_approach_points=16)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
             qpos = grasp_qpos(hand, D)
             demos = thumb_touching_demos(obj, hand, qpos, TRIALS)

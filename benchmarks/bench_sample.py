@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import resource
 import tempfile
@@ -97,8 +98,10 @@ def stage_run(obj, hand, out: Path, workers: int = 1) -> dict:
     children_start = resource.getrusage(resource.RUSAGE_CHILDREN)
     grasps = sample_grasps(obj, hand, out, SampleParams(), seed=0, workers=workers)
     seconds = time.perf_counter() - start
-    # The pool's worker processes have been joined when the stage returns: their CPU time is
-    # in RUSAGE_CHILDREN (start-up included).
+    # The stage returns while its started workers may still be exiting; once joined, their CPU
+    # time (start-up and exit included) is in RUSAGE_CHILDREN.
+    for child in multiprocessing.active_children():
+        child.join()
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
     children_s = (children.ru_utime + children.ru_stime) - (children_start.ru_utime + children_start.ru_stime)
     summary = json.loads((out / "sample.json").read_text())
@@ -131,7 +134,7 @@ def load_line(start_load: tuple[float, float, float]) -> str:
 
 
 STAGE_HEADER = ["hand", "workers", "|D|", "wall s", "CPU s", "start-up s", "grasps/s", "evals/s", "seeds",
-                "candidates", "rounds", "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
+                "candidates", "chunks", "abandoned", "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
                 "max penetration mm", "coverage 5 cm", "D as 1 worker"]
 
 
@@ -143,7 +146,7 @@ def stage_rows(obj, hand, root: Path) -> list[list]:
         first = first or s["grasps_set"]
         rows.append([hand.name, workers, s["grasps"], s["wall_s"], s["cpu_s"], s["worker_startup_s"],
                      s["grasps_per_s"], s["energy_evaluations"] / s["wall_s"], s["seeds"], s["candidates"],
-                     s["rounds"], s["rejected_penetration"], s["rejected_self_collision"],
+                     s["chunks"], s["abandoned_chunks"], s["rejected_penetration"], s["rejected_self_collision"],
                      s["rejected_few_contacts"], s["max_penetration_mm"], s["coverage"],
                      "yes" if same_grasps(first, s["grasps_set"]) else "NO"])
         print(obj.name, hand.name, f"workers={workers}", s["grasps"],
@@ -182,12 +185,12 @@ def main() -> None:
                               r["max_difference"], r["compared"]])
             stage_table += stage_rows(obj, hand, root)
         body = (
-            load_line(start_load) + f"Object: bundled `{OBJECT}`; default `SampleParams` (first round "
-            f"{SampleParams().n_approach_points} approach points x 4 rolls x 4 distances in "
-            f"{SampleParams().seed_chunks} chunks with their own random streams, "
-            f"{SampleParams().n_steps} annealing steps per chain, each chain lists its best "
-            f"{SampleParams().keep_per_seed} + {SampleParams().spare_per_seed} spare unique states, "
-            f"top-up rounds until |D| >= {SampleParams().min_grasps}). Goal: D of 2048 grasps in "
+            load_line(start_load) + f"Object: bundled `{OBJECT}`; default `SampleParams` (approach "
+            f"points x 4 rolls x 4 distances in chunks of {SampleParams().chunk_points} points with "
+            f"their own random streams, at least {SampleParams().n_approach_points} points, more "
+            f"chunks until |D| >= {SampleParams().min_grasps}; {SampleParams().n_steps} annealing "
+            f"steps per chain, each chain lists its best {SampleParams().keep_per_seed} + "
+            f"{SampleParams().spare_per_seed} spare unique states). Goal: D of 2048 grasps in "
             "under 10 s per object and hand.\n\n"
             "## Contact-energy evaluations per second\n\n"
             f"Batched: {CONFIGS} configurations in one call (forward kinematics + energy). Baseline: "
@@ -204,7 +207,9 @@ def main() -> None:
             "its worker had imported everything and built its sampler (this process samples "
             "meanwhile). `CPU s`: this process plus its worker processes (other engineers' jobs "
             "inflate wall time more than CPU time). `D as 1 worker`: bitwise the same grasps. "
-            "`evals/s` counts every contact-energy evaluation of the run over its wall time; "
+            "`evals/s` counts the contact-energy evaluations of D's chunks over the run's wall "
+            "time; `abandoned`: chunks stopped part-way because D stopped needing them (the "
+            "other process completed D meanwhile; their work is in `CPU s` only); "
             "`candidates`: listed states that went through "
             "the checks (a palm found too deep before auto-close counts as a penetration "
             "rejection). `max penetration mm`: the deepest point the final check measured in D; "
@@ -222,7 +227,7 @@ def main() -> None:
                     s = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}",
                                   args.workers)
                     rows.append([name, hand_name, s["grasps"], s["wall_s"], s["cpu_s"], s["seeds"],
-                                 s["rounds"], s["rejected_penetration"], s["rejected_few_contacts"],
+                                 s["chunks"], s["abandoned_chunks"], s["rejected_penetration"], s["rejected_few_contacts"],
                                  s["max_penetration_mm"], s["coverage"]])
                     print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
                           flush=True)
@@ -237,7 +242,7 @@ def main() -> None:
                     "the hand geoms and of the object whose samples leave room for a deeper point are split and measured "
                     "again), self-colliding, or touching "
                     "the object (within 5 mm) with fewer than 3 links.\n\n"
-                    + markdown_table(["object", "hand", "|D|", "wall s", "CPU s", "seeds", "rounds",
+                    + markdown_table(["object", "hand", "|D|", "wall s", "CPU s", "seeds", "chunks", "abandoned",
                                       "rej. penetration", "rej. < 3 contacts",
                                       "max penetration mm", "coverage 5 cm"], rows))
             print(write_report("sample_sweep", "Sample: every bundled object and hand", body))

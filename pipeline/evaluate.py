@@ -663,7 +663,8 @@ def tables_markdown(setup: EvalSetup, table_one: list[dict[str, Any]], table_two
         f"- command: `{command}`",
         f"- objects ({len(setup.objects)}): {', '.join(setup.objects)}",
         f"- hands: {', '.join(setup.hands)}; intents: {', '.join(setup.intents)}",
-        f"- D per object x hand: {sample.n_approach_points} approach points x "
+        f"- D per object x hand: {sample.n_approach_points} approach points (more, up to "
+        f"{sample.max_approach_points}, while |D| < {sample.min_grasps}) x "
         f"{len(sample.roll_angles_deg)} rolls x {len(sample.approach_distances_m)} distances, "
         f"best {sample.keep_per_seed} per annealing run",
         f"- runs: `{setup.runs_dir}/spec` (seed {setup.seed}) and `{setup.runs_dir}/demo_<hand>` "

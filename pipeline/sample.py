@@ -16,13 +16,15 @@ when the distance measured at its sample leaves no room, by the 1-Lipschitz sign
 distance, for any point of it deeper than the bound; the others are split and measured
 again (:meth:`GraspSampler.penetration_check`). Each chain also lists
 ``spare_per_seed`` next-best states: a state whose palm is already too deep is dropped before
-auto-close, and a chain that lost grasps to the checks tries its next states while the round
-is short, so fewer seeds reach the target; a chain still gives at most ``keep_per_seed``.
+auto-close, and a chain that lost grasps to the checks tries its next states, so fewer seeds
+reach the target; a chain still gives at most ``keep_per_seed``.
 
-Each round's seeds are split into a fixed number of chunks (``seed_chunks``), each with its own
-random stream spawned from ``np.random.SeedSequence(seed)`` and consumed in a fixed order; with
-``workers`` > 1 the chunks also run in spawned worker processes, and they are merged in chunk
-order: the same inputs and seed give bitwise the same D, whatever the number of workers.
+Approach points are seeded in chunks (``chunk_points``), each with its own random stream
+(``np.random.SeedSequence(seed, spawn_key=(chunk,))``) consumed in a fixed order. Whoever is
+free takes the next chunk: this process and, with ``workers`` > 1, spawned worker processes,
+while D may still need it. D is the shortest run of chunks from the first that reaches
+``min_grasps``, merged in chunk order: the same inputs and seed give bitwise the same D,
+whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ import functools
 import itertools
 import logging
 import math
+import os
+import threading
 import time
 import typing
 from pathlib import Path
@@ -1154,10 +1158,13 @@ class GraspSampler:
     def _state_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.max(np.abs(a - b) / self.var_jump, axis=1)
 
-    def anneal(self, centre: np.ndarray, frame: np.ndarray,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def anneal(self, centre: np.ndarray, frame: np.ndarray, rng: np.random.Generator,
+               checkpoint: typing.Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Runs one chain per seed; returns its best ``keep_per_seed + spare_per_seed`` unique
         legal states, lowest energy first.
+
+        Args:
+            checkpoint: called before every step; it may raise to stop the chains.
 
         Returns:
             values (B, L, V) and energies (B, L) (+inf where a chain found fewer).
@@ -1174,6 +1181,8 @@ class GraspSampler:
         best_energy = np.full((batch, keep), np.inf)
         self._offer(best_values, best_energy, current, energy, legal)
         for step in track(range(p.n_steps), f"sample: annealing {batch} chains"):
+            if checkpoint is not None:
+                checkpoint()
             t_move = self._cooling(step, p.neighbor_cooling, p.neighbor_dims) * p.neighbor_scale
             t_accept = self._cooling(step, p.accept_cooling, p.accept_dims)
             proposal = self._neighbour(current, t_move, rng)
@@ -1668,8 +1677,8 @@ def palm_centres(hand: Any, grasps: GraspSet) -> np.ndarray:
 
 
 @dataclasses.dataclass
-class _Round:
-    """Accepted grasps of one round of seeds, plus its counters."""
+class _Chunk:
+    """Accepted grasps of one chunk of seeds, plus its counters."""
 
     palm_pos: np.ndarray
     palm_quat: np.ndarray
@@ -1681,16 +1690,17 @@ class _Round:
     seed_theta: np.ndarray
     seed_distance: np.ndarray
     counts: dict[str, int]
-    evaluations: int = 0  # contact-energy evaluations the round ran
+    evaluations: int = 0  # contact-energy evaluations the chunk ran
 
 
-def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarray,
-                     values: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarray, values: np.ndarray,
+                     checkpoint: typing.Callable[[], None] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Auto-closes annealed states and runs the final checks on them.
 
     Args:
         centre: (M, 3) seed palm centres; frame: (M, 3, 3) seed approach frames.
         values: (M, V) annealed search variables.
+        checkpoint: called between the costly steps; it may raise to stop the work.
 
     Returns:
         ok (M,): the grasps that pass every check; and a dict of (M, ...) arrays: palm_pos,
@@ -1701,6 +1711,8 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
     palm_pos, palm_mat = sampler.palm_pose(centre, frame, values)
     palm_quat = _mat_to_quat(palm_mat)
     dofs = sampler.auto_close(palm_pos, palm_mat, sampler.dofs_from_amplitudes(values[:, 3:]))
+    if checkpoint is not None:
+        checkpoint()
 
     # Links that collide with the hand move the DOFs driving them half way towards the open
     # hand (free of self-collision), a few times; what still collides is rejected below.
@@ -1716,6 +1728,8 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
 
     xpos, xmat = sampler.kin.forward(palm_pos, palm_mat, hand.joints_from_dofs(dofs))
     clearance, deep, depth = sampler.penetration_check(xpos, xmat)  # (M, bodies) each
+    if checkpoint is not None:
+        checkpoint()
 
     # Auto-close measures coarser points than the final check, so a link can end up deeper
     # than the bound; its nearest closing DOFs open by a small step, a few times, while the
@@ -1753,19 +1767,19 @@ def _close_and_check(sampler: GraspSampler, centre: np.ndarray, frame: np.ndarra
                 "rejected_self_collision": self_hit, "rejected_few_contacts": ~touching}
 
 
-def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator,
-                  wanted: int | None = None) -> _Round:
+def _sample_chunk(sampler: GraspSampler, n_points: int, rng: np.random.Generator,
+                  checkpoint: typing.Callable[[], None] | None = None) -> _Chunk:
     """Seeds ``n_points`` approach points, anneals, auto-closes and checks; keeps what passes.
 
-    The best ``keep_per_seed`` states of every chain are auto-closed and checked first. While
-    the round holds fewer than ``wanted`` grasps, chains that lost some to the checks try
-    their next-best listed states (``spare_per_seed`` of them, best first), so that each chain
-    still gives at most ``keep_per_seed`` grasps: cheaper than annealing new seeds. A state
-    whose palm is already too deep (:meth:`GraspSampler.fixed_bodies_too_deep`) is passed
-    over before auto-close and counts as a penetration rejection.
+    The best ``keep_per_seed`` states of every chain are auto-closed and checked first; chains
+    that lost some to the checks then try their next-best listed states (``spare_per_seed``
+    of them, best first), so that each chain still gives at most ``keep_per_seed`` grasps:
+    cheaper than annealing new seeds. A state whose palm is already too deep
+    (:meth:`GraspSampler.fixed_bodies_too_deep`) is passed over before auto-close and counts
+    as a penetration rejection.
 
     Args:
-        wanted: grasps the round should reach, if it can (None: the first pass only).
+        checkpoint: called during annealing and the checks; it may raise to abandon the chunk.
     """
     params = sampler.params
     points, normals = sample_surface(sampler.obj.mesh, n_points, rng)
@@ -1778,7 +1792,7 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
     frame = sampler.seed_frames(seed_point, normals[pi], seed_theta)
     centre = seed_point + seed_distance[:, None] * normals[pi]
 
-    values, energies = sampler.anneal(centre, frame, rng)  # (B, L, V), (B, L); sorted, inf last
+    values, energies = sampler.anneal(centre, frame, rng, checkpoint)  # (B, L, V), (B, L); sorted, inf last
     batch, listed = energies.shape
     # States whose palm is already too deep can never pass (nothing moves the palm): they are
     # rejected before auto-close, so the chain's next state takes their place.
@@ -1815,18 +1829,16 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
                                                  slots, axis=1))
         palm_rejections += int(passed.sum())
         next_slot += last + 1
-        ok, result = _close_and_check(sampler, centre[chain], frame[chain], values[chain, slot])
+        ok, result = _close_and_check(sampler, centre[chain], frame[chain], values[chain, slot], checkpoint)
         parts.append((chain, slot, result | {"ok": ok}))
         np.add.at(kept, chain[ok], 1)
-        if wanted is None or int(kept.sum()) >= wanted:
-            break
 
     counts = {"seeds": int(batch), "candidates": palm_rejections, "grasps": 0,
               "rejected_penetration": palm_rejections, "rejected_joint_limits": 0,
               "rejected_self_collision": 0, "rejected_few_contacts": 0}
     if not parts:  # every listed state of every chain rejected (or none found)
         empty = np.zeros((0, 3))
-        return _Round(empty, np.zeros((0, 4)), np.zeros((0, len(sampler.hand.joint_names))),
+        return _Chunk(empty, np.zeros((0, 4)), np.zeros((0, len(sampler.hand.joint_names))),
                       np.zeros((0, len(sampler.dof_lower))), np.zeros(0), np.zeros(0), empty,
                       np.zeros(0), np.zeros(0), counts)
     # Grasps in (chain, listed rank) order, whatever pass found them.
@@ -1842,7 +1854,7 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
     for key in counts:
         if key.startswith("rejected_"):
             counts[key] += int(result[key].sum())
-    return _Round(result["palm_pos"][ok], result["palm_quat"][ok], result["joints"][ok],
+    return _Chunk(result["palm_pos"][ok], result["palm_quat"][ok], result["joints"][ok],
                   result["dofs"][ok], result["energy"][ok], result["penetration"][ok],
                   seed_point[src], seed_theta[src], seed_distance[src], counts)
 
@@ -1851,58 +1863,108 @@ def _sample_round(sampler: GraspSampler, n_points: int, rng: np.random.Generator
 # Chunks of seeds and worker processes.
 
 
-def _chunk_sizes(n_points: int, chunks: int) -> list[int]:
-    """Approach points of each of ``chunks`` chunks (as even as possible; empty ones dropped)."""
-    return [size for size in (len(a) for a in np.array_split(np.arange(n_points), chunks)) if size]
+@dataclasses.dataclass(frozen=True)
+class _ChunkPlan:
+    """The chunks of approach points a stage may seed, and which of them D needs.
+
+    The first ``n_approach_points`` are split as evenly as possible into chunks of at most
+    ``chunk_points``; further chunks of ``chunk_points`` follow, up to ``max_approach_points``
+    in all. D is the shortest run of chunks from the first (at least the ``first`` ones) whose
+    grasps reach ``min_grasps``: a fact of the chunks' results alone, whoever ran them.
+    """
+
+    sizes: tuple[int, ...]  # approach points of every chunk that may be seeded
+    first: int  # chunks seeded in any case (the first n_approach_points)
+    min_grasps: int
+
+    @classmethod
+    def of(cls, params: SampleParams) -> _ChunkPlan:
+        size, first_points = params.chunk_points, params.n_approach_points
+        first = [len(a) for a in np.array_split(np.arange(first_points), -(-first_points // size))]
+        more, last = divmod(params.max_approach_points - first_points, size)
+        return cls(tuple(first + [size] * more + ([last] if last else [])), len(first), params.min_grasps)
+
+    def stream(self, seed: int, chunk: int) -> np.random.SeedSequence:
+        """Chunk ``chunk``'s random stream: fixed by the seed and the chunk's index alone."""
+        return np.random.SeedSequence(seed, spawn_key=(chunk,))
+
+    def bound(self, grasps: dict[int, int]) -> int:
+        """The first chunk that D cannot need, given the grasps of the chunks finished so far
+        (index -> grasps): chunk k is needed while it is one of the first, or while the finished
+        chunks before it hold fewer than ``min_grasps``. Once every chunk below the bound has
+        finished, those chunks are D."""
+        total = 0
+        for chunk in range(len(self.sizes)):
+            if chunk >= self.first and total >= self.min_grasps:
+                return chunk
+            total += grasps.get(chunk, 0)
+        return len(self.sizes)
 
 
-def _chunk_streams(seed: int, round_index: int, count: int, max_rounds: int) -> list[np.random.SeedSequence]:
-    """The random streams of one round's chunks: fixed by the seed, the round and the chunk,
-    so D does not depend on how many processes run the chunks."""
-    return np.random.SeedSequence(seed).spawn(max_rounds)[round_index].spawn(count)
-
-
-def _merge_rounds(parts: list[_Round]) -> _Round:
-    """One round from its chunks, in chunk order (counts summed)."""
-    fields = [f.name for f in dataclasses.fields(_Round) if f.name not in ("counts", "evaluations")]
+def _merge_chunks(parts: list[_Chunk]) -> _Chunk:
+    """One result from chunks, in their order (counts summed)."""
+    fields = [f.name for f in dataclasses.fields(_Chunk) if f.name not in ("counts", "evaluations")]
     merged = {name: np.concatenate([getattr(p, name) for p in parts]) for name in fields}
     counts = {key: sum(p.counts[key] for p in parts) for key in parts[0].counts}
-    return _Round(**merged, counts=counts, evaluations=sum(p.evaluations for p in parts))
+    return _Chunk(**merged, counts=counts, evaluations=sum(p.evaluations for p in parts))
 
 
-def _run_chunk_with(sampler: GraspSampler, task: tuple[int, np.random.SeedSequence, int | None]) -> _Round:
-    """One chunk of a round: ``task`` = (approach points, random stream, grasps wanted)."""
-    n_points, stream, wanted = task
+class _ChunkAbandoned(Exception):
+    """Raised inside a chunk that D stopped needing while it ran."""
+
+
+def _run_chunk_with(sampler: GraspSampler, task: tuple[int, int, np.random.SeedSequence],
+                    needed: typing.Callable[[], bool] | None = None) -> _Chunk | None:
+    """One chunk: ``task`` = (index, approach points, random stream).
+
+    Args:
+        needed: asked during the chunk's work; False abandons it (None: never).
+
+    Returns:
+        The chunk's grasps and counters; None if it was abandoned.
+    """
+    _, n_points, stream = task
+
+    def checkpoint() -> None:
+        if not needed():
+            raise _ChunkAbandoned
+
     before = sampler.energy_evaluations
-    result = _sample_round(sampler, n_points, np.random.default_rng(stream), wanted)
+    try:
+        result = _sample_chunk(sampler, n_points, np.random.default_rng(stream),
+                               None if needed is None else checkpoint)
+    except _ChunkAbandoned:
+        return None
     result.evaluations = sampler.energy_evaluations - before
     return result
 
 
-_LEAD_TAKES_CHUNKS = True  # False (tests): the workers run every chunk of a shared round
+_LEAD_TAKES_CHUNKS = True  # False (tests): the workers run every chunk
 
 _WORKER_SAMPLER: GraspSampler | None = None
+_WORKER_BOUND: Any = None  # the lead's shared ChunkPlan bound (multiprocessing Value)
 _WORKER_READY_AT = 0.0  # time.time() when this worker's sampler was built
 
 
-def _init_worker(payload_path: str) -> None:
+def _init_worker(payload_path: str, bound: Any) -> None:
     """Builds the worker's own sampler once (imports, numba cache load and the sampler's
     tables are the workers' start-up cost) from the file of ``pipeline.workers.payload_file``."""
-    global _WORKER_SAMPLER, _WORKER_READY_AT
+    global _WORKER_SAMPLER, _WORKER_BOUND, _WORKER_READY_AT
     use_one_blas_thread()
     obj, hand, params = load_payload(payload_path)
-    _WORKER_SAMPLER = GraspSampler(obj, hand, params)
+    _WORKER_SAMPLER, _WORKER_BOUND = GraspSampler(obj, hand, params), bound
     _WORKER_READY_AT = time.time()
 
 
-def _worker_ready() -> float:
-    """When this worker finished its start-up (a no-op task: it runs after the initializer)."""
-    return _WORKER_READY_AT
+def _worker_ready() -> tuple[int, float]:
+    """This worker's process id and when it finished its start-up (a no-op task: it runs
+    after the initializer)."""
+    return os.getpid(), _WORKER_READY_AT
 
 
-def _worker_chunk(task: tuple[int, np.random.SeedSequence, int | None]) -> tuple[_Round, float]:
+def _worker_chunk(task: tuple[int, int, np.random.SeedSequence]) -> _Chunk | None:
     assert _WORKER_SAMPLER is not None
-    return _run_chunk_with(_WORKER_SAMPLER, task), _WORKER_READY_AT
+    return _run_chunk_with(_WORKER_SAMPLER, task, lambda: task[0] < _WORKER_BOUND.value)
 
 
 def _portable_object(obj: Any) -> Any:
@@ -1913,153 +1975,192 @@ def _portable_object(obj: Any) -> Any:
 
 
 class _ChunkRunner:
-    """Runs a round's chunks: here, and with ``workers`` > 1 also in ``workers - 1`` spawned
-    processes that take the next chunk as soon as they are free (this process works on chunks
-    meanwhile, so the workers' start-up overlaps useful work). Results are merged in chunk
-    order, so they do not depend on who ran which chunk.
+    """Runs the chunks of a plan until D is complete: here, and with ``workers`` > 1 also in
+    ``workers - 1`` spawned processes, started on entering the context. Whoever is free takes
+    the next chunk that D may still need (this process works meanwhile, so the workers'
+    start-up overlaps useful work), and a chunk that D stops needing while it runs is
+    abandoned. D's chunks are merged in their order, so the result does not depend on who ran
+    which chunk.
     """
 
-    def __init__(self, sampler: GraspSampler, workers: int):
-        self.sampler, self.workers = sampler, max(1, int(workers))
+    def __init__(self, obj: Any, hand: Any, params: SampleParams, workers: int, plan: _ChunkPlan, seed: int):
+        self.payload = (_portable_object(obj), hand, params)
+        self.workers, self.plan, self.seed = max(1, int(workers)), plan, seed
+        self.sampler: GraspSampler | None = None  # this process's own (see run)
         self.pool = None
         self._payload = contextlib.ExitStack()  # the workers' start-up file, removed on exit
         self.ready: list = []  # futures of the workers' start-up pings
         self.started_at = 0.0
-        self.worker_chunks = 0  # chunks the workers ran
-        self.evaluations = 0
+        self.results: dict[int, _Chunk] = {}
+        self.bound = len(plan.sizes)  # the first chunk D cannot need (plan.bound of the results)
+        self.shared_bound: Any = None  # the same, for the workers
+        self.worker_ran: set[int] = set()  # chunks the workers finished
+        self.abandoned = 0  # chunks stopped because D stopped needing them
+        self._lock = threading.Lock()
+        self._next = 0  # the next chunk to hand out
 
     def __enter__(self) -> "_ChunkRunner":
+        if self.workers > 1 and len(self.plan.sizes) > 1:
+            self._start_pool()
         return self
 
     def __exit__(self, *exc) -> None:
         with self._payload:
             if self.pool is not None:
-                self.pool.shutdown(wait=True, cancel_futures=True)
+                # Workers that have started need nothing more: they exit on their own (a few
+                # tenths of a second of teardown nobody has to wait for). One still starting
+                # would read the start-up file, which is removed next, so it is waited for.
+                self.pool.shutdown(wait=len(self._started_workers()) < self.workers - 1, cancel_futures=True)
 
     def _start_pool(self) -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        s = self.sampler
+        context = multiprocessing.get_context("spawn")
         self.started_at = time.time()
-        path = self._payload.enter_context(payload_file((_portable_object(s.obj), s.hand, s.params)))
-        self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(path,))
+        path = self._payload.enter_context(payload_file(self.payload))
+        self.shared_bound = context.Value("q", self.bound, lock=False)  # written by this process only
+        self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=context,
+                                        initializer=_init_worker, initargs=(path, self.shared_bound))
         # A worker takes its first chunk only once it has started (see _run_shared): a chunk
         # handed to a starting worker would wait while this process runs out of chunks.
         self.ready = [self.pool.submit(_worker_ready) for _ in range(self.workers - 1)]
 
+    def _started_workers(self) -> dict[int, float]:
+        """Process id -> start-up end (time.time()) of the workers known to have started."""
+        return dict(f.result() for f in self.ready if f.done() and not f.cancelled() and f.exception() is None)
+
     @property
     def startup_s(self) -> float:
         """Seconds from starting the pool until its last started worker was ready (0: none was)."""
-        ready_at = [f.result() for f in self.ready if f.done() and f.exception() is None]
+        ready_at = self._started_workers().values()
         return max(ready_at) - self.started_at if ready_at else 0.0
 
-    def run(self, tasks: list[tuple[int, np.random.SeedSequence, int | None]]) -> _Round:
-        """Runs every chunk of a round; returns their merged result (chunk order)."""
-        results: list[_Round | None] = [None] * len(tasks)
-        if self.workers > 1 and len(tasks) > 1:
-            self._run_shared(tasks, results)
-        else:
-            results = [_run_chunk_with(self.sampler, task) for task in tasks]
-        merged = _merge_rounds(results)
-        self.evaluations += merged.evaluations
-        return merged
+    @property
+    def worker_chunks(self) -> int:
+        """Chunks of D that the workers ran."""
+        return sum(1 for chunk in self.worker_ran if chunk < self.bound)
 
-    def _run_shared(self, tasks, results) -> None:
+    def _task(self, chunk: int) -> tuple[int, int, np.random.SeedSequence]:
+        return chunk, self.plan.sizes[chunk], self.plan.stream(self.seed, chunk)
+
+    def _claim(self) -> int | None:
+        """The next chunk D may need, or None."""
+        with self._lock:
+            if self._next >= self.bound:
+                return None
+            self._next += 1
+            return self._next - 1
+
+    def _finish(self, chunk: int, result: _Chunk | None, by_worker: bool) -> None:
+        with self._lock:
+            if result is None:
+                self.abandoned += 1
+                return
+            self.results[chunk] = result
+            if by_worker:
+                self.worker_ran.add(chunk)
+            self.bound = self.plan.bound({k: r.counts["grasps"] for k, r in self.results.items()})
+            if self.shared_bound is not None:
+                self.shared_bound.value = self.bound
+
+    def _stop(self) -> None:
+        """No further chunks are handed out, and running ones are abandoned (after an error)."""
+        with self._lock:
+            self.bound = 0
+            if self.shared_bound is not None:
+                self.shared_bound.value = 0
+
+    def run(self, sampler: GraspSampler) -> list[_Chunk]:
+        """Runs chunks until D is complete, this process with ``sampler``; returns D's chunks
+        in order."""
+        self.sampler = sampler
+        if self.pool is not None:
+            self._run_shared()
+        else:
+            while (chunk := self._claim()) is not None:
+                self._finish(chunk, _run_chunk_with(self.sampler, self._task(chunk)), by_worker=False)
+        missing = [chunk for chunk in range(self.bound) if chunk not in self.results]
+        if missing:  # defensive: every chunk D needs must have run
+            raise RuntimeError(f"sample: chunks {missing} of D were handed out but never finished")
+        return [self.results[chunk] for chunk in range(self.bound)]
+
+    def _run_shared(self) -> None:
         """Chunks go, in order, to whoever is free: each worker holds one chunk at a time (a
         feeder thread hands it the next when it returns one), this process takes the others."""
         import concurrent.futures
         import queue
-        import threading
 
-        if self.pool is None:
-            self._start_pool()
-        lock, following, errors = threading.Lock(), [0], []
-
-        def claim() -> int | None:
-            with lock:
-                if following[0] >= len(tasks) or errors:
-                    return None
-                following[0] += 1
-                return following[0] - 1
+        errors: list[BaseException] = []
 
         def feed() -> None:
             try:
                 feed_workers()
             except BaseException as error:  # a broken pool: re-raised by the caller's thread
                 errors.append(error)
+                self._stop()
 
         def feed_workers() -> None:
             finished: queue.Queue = queue.Queue()
 
-            def submit(index: int) -> None:
-                self.pool.submit(_worker_chunk, tasks[index]).add_done_callback(
-                    lambda future: finished.put((index, future)))
+            def submit(chunk: int) -> None:
+                self.pool.submit(_worker_chunk, self._task(chunk)).add_done_callback(
+                    lambda future: finished.put((chunk, future)))
 
             active = 0
             for ready in self.ready:
                 # Wait for the worker's start-up, unless this process has taken every chunk.
-                while not ready.done() and following[0] < len(tasks) and not errors:
+                while not ready.done() and self._next < self.bound:
                     concurrent.futures.wait([ready], timeout=0.02)
-                if not ready.done() or (index := claim()) is None:
+                if not ready.done() or (chunk := self._claim()) is None:
                     break
                 ready.result()  # a worker that failed to start raises here
-                submit(index)
+                submit(chunk)
                 active += 1
             while active:
-                index, future = finished.get()
+                chunk, future = finished.get()
                 active -= 1
                 try:
-                    results[index], _ = future.result()
-                    self.worker_chunks += 1
+                    self._finish(chunk, future.result(), by_worker=True)
                 except BaseException as error:  # re-raised by the caller's thread
                     errors.append(error)
+                    self._stop()
                     continue
-                if (index := claim()) is not None:
-                    submit(index)
+                if (chunk := self._claim()) is not None:
+                    submit(chunk)
                     active += 1
+            # Nothing more for the workers: they may begin their exit while this process works.
+            self.pool.shutdown(wait=False)
 
         feeder = threading.Thread(target=feed, name="sample-chunk-feeder", daemon=True)
         feeder.start()
         try:
             with one_blas_thread():  # this process samples beside its workers
-                while _LEAD_TAKES_CHUNKS and (index := claim()) is not None:
-                    results[index] = _run_chunk_with(self.sampler, tasks[index])
-        except BaseException as error:
-            errors.append(error)  # no further chunks are handed out
+                while _LEAD_TAKES_CHUNKS and (chunk := self._claim()) is not None:
+                    result = _run_chunk_with(self.sampler, self._task(chunk), lambda: chunk < self.bound)
+                    self._finish(chunk, result, by_worker=False)
+        except BaseException:
+            self._stop()  # no further chunks are handed out, running ones are abandoned
             raise
         finally:
             feeder.join()
         if errors:
             raise errors[0]
-        if any(result is None for result in results):  # defensive: every chunk must have run
-            raise RuntimeError("sample: a chunk of seeds was handed out but never ran")
-
-
-def _round_tasks(params: SampleParams, seed: int, round_index: int, n_points: int,
-                 wanted: int | None) -> list[tuple[int, np.random.SeedSequence, int | None]]:
-    """A round of ``n_points`` approach points as ``params.seed_chunks`` chunks, each with its
-    own stream and its share of the grasps the round wants."""
-    sizes = _chunk_sizes(n_points, params.seed_chunks)
-    streams = _chunk_streams(seed, round_index, len(sizes), params.max_rounds)
-    return [(size, stream, None if wanted is None else int(math.ceil(wanted * size / n_points)))
-            for size, stream in zip(sizes, streams)]
 
 
 def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed: int,
                   workers: int = 1) -> GraspSet:
     """Samples the contact-agnostic grasp set D of one object and hand; writes ``grasps.npz``.
 
-    A first round seeds ``n_approach_points`` approach points; while D holds fewer than
-    ``min_grasps`` grasps, further rounds (at most ``max_rounds`` in all) seed as many new
-    points as the yield so far says are missing, so that every hand and object reaches the
-    target without paying for the worst case everywhere.
+    Approach points are seeded in chunks (:class:`_ChunkPlan`): the first
+    ``n_approach_points`` in any case, then chunks of ``chunk_points`` while D holds fewer than
+    ``min_grasps`` grasps (at most ``max_approach_points`` in all), so that every hand and
+    object reaches the target without paying for the worst case everywhere.
 
-    Each round's approach points are split into ``params.seed_chunks`` chunks, each with its
-    own random stream (``np.random.SeedSequence(seed)``, spawned per round and chunk); with
-    ``workers`` > 1 chunks also run in ``workers - 1`` spawned processes. The chunks are
-    merged in chunk order, so D is bitwise the same for any ``workers``.
+    Each chunk has its own random stream (``np.random.SeedSequence(seed, spawn_key=(chunk,))``);
+    with ``workers`` > 1 chunks also run in ``workers - 1`` spawned processes. D is the
+    shortest run of chunks from the first that reaches the target, merged in chunk order, so it
+    is bitwise the same for any ``workers``.
 
     Args:
         obj: the ``PreparedObject``.
@@ -2082,68 +2183,57 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
 
     if params.n_approach_points < 1 or not params.roll_angles_deg or not params.approach_distances_m:
         raise InputError("sample: n_approach_points, roll_angles_deg and approach_distances_m must be "
-                         "non-empty; set e.g. sample.n_approach_points=80")
-    if params.keep_per_seed < 1 or params.n_steps < 0 or params.max_rounds < 1 or params.seed_chunks < 1:
-        raise InputError("sample: keep_per_seed, max_rounds and seed_chunks must be >= 1 and n_steps >= 0; "
-                         "set e.g. sample.keep_per_seed=2")
-    if params.top_up_min_points < 1 or not params.top_up_factor > 0:
-        raise InputError("sample: top_up_min_points must be >= 1 and top_up_factor > 0; "
-                         "set e.g. sample.top_up_min_points=8 sample.top_up_factor=1.5")
+                         "non-empty; set e.g. sample.n_approach_points=64")
+    if params.keep_per_seed < 1 or params.n_steps < 0 or params.chunk_points < 1:
+        raise InputError("sample: keep_per_seed and chunk_points must be >= 1 and n_steps >= 0; "
+                         "set e.g. sample.keep_per_seed=2 sample.chunk_points=16")
+    if params.max_approach_points < params.n_approach_points:
+        raise InputError(f"sample: max_approach_points={params.max_approach_points} is below "
+                         f"n_approach_points={params.n_approach_points}; raise sample.max_approach_points")
     started = time.perf_counter()
-    sampler = GraspSampler(obj, hand, params)
-    per_point = params.keep_per_seed * len(params.roll_angles_deg) * len(params.approach_distances_m)
+    plan = _ChunkPlan.of(params)
+    with _ChunkRunner(obj, hand, params, workers, plan, seed) as runner:  # workers start first
+        chunks = runner.run(GraspSampler(obj, hand, params))
+    merged = _merge_chunks(chunks)
 
-    with _ChunkRunner(sampler, workers) as runner:
-        rounds = [runner.run(_round_tasks(params, seed, 0, params.n_approach_points, params.min_grasps))]
-        while len(rounds) < params.max_rounds:
-            have = sum(r.counts["grasps"] for r in rounds)
-            if have >= params.min_grasps:
-                break
-            points_so_far = sum(r.counts["seeds"] for r in rounds) * params.keep_per_seed // per_point
-            grasps_per_point = max(have / max(points_so_far, 1), 1.0)  # >= 1: a bounded next round
-            missing = int(math.ceil(params.top_up_factor * (params.min_grasps - have) / grasps_per_point))
-            rounds.append(runner.run(_round_tasks(params, seed, len(rounds), max(params.top_up_min_points, missing),
-                                                  params.min_grasps - have)))
-
-    def stack(name: str) -> np.ndarray:
-        return np.concatenate([getattr(r, name) for r in rounds])
-
-    energy = stack("energy")
+    energy = merged.energy
     if len(energy) == 0:
         raise StageError(f"sample: no grasp of hand '{hand.name}' on object '{obj.name}' passed the "
                          f"penetration, joint-limit and self-collision checks; raise "
-                         f"sample.n_approach_points or sample.n_steps")
+                         f"sample.max_approach_points or sample.n_steps")
     rank = np.empty(len(energy))
     rank[np.argsort(energy, kind="stable")] = np.arange(len(energy))
     grasps = GraspSet(
         hand=hand.name, object=obj.name, intent="",
         joint_names=list(hand.joint_names), dof_names=list(hand.dof_names),
-        palm_pos=stack("palm_pos"), palm_quat=stack("palm_quat"),
-        joints=stack("joints"), dofs=stack("dofs"),
+        palm_pos=merged.palm_pos, palm_quat=merged.palm_quat,
+        joints=merged.joints, dofs=merged.dofs,
         scores={"contact_energy": energy, "contact_energy_rank": rank,
-                "penetration_mm": 1000.0 * stack("penetration")},
-        extra={"seed_point": stack("seed_point"), "seed_theta": stack("seed_theta"),
-               "seed_distance": stack("seed_distance")},
+                "penetration_mm": 1000.0 * merged.penetration},
+        extra={"seed_point": merged.seed_point, "seed_theta": merged.seed_theta,
+               "seed_distance": merged.seed_distance},
     )
     total_s = time.perf_counter() - started
+    approach_points = sum(plan.sizes[:len(chunks)])
     if len(grasps) < params.min_grasps:
-        log.warning("sample %s/%s: D has %d grasps, fewer than sample.min_grasps=%d after %d rounds; raise "
-                    "sample.max_rounds or sample.n_approach_points", obj.name, hand.name, len(grasps),
-                    params.min_grasps, len(rounds))
+        log.warning("sample %s/%s: D has %d grasps, fewer than sample.min_grasps=%d after %d approach "
+                    "points; raise sample.max_approach_points", obj.name, hand.name, len(grasps),
+                    params.min_grasps, approach_points)
     out_dir = Path(out_dir)
     grasps.save(out_dir / GRASPS_FILE)
     summary: dict[str, Any] = {"hand": hand.name, "object": obj.name, "seed": seed,
-                               "rounds": len(rounds), "annealing_steps": params.n_steps,
-                               "workers": runner.workers, "seed_chunks": params.seed_chunks}
-    for key in rounds[0].counts:
-        summary[key] = sum(r.counts[key] for r in rounds)
+                               "approach_points": approach_points, "chunks": len(chunks),
+                               "chunk_points": params.chunk_points, "annealing_steps": params.n_steps,
+                               "workers": runner.workers}
+    summary.update(merged.counts)
     summary.update({
-        "energy_evaluations": int(runner.evaluations), "total_s": total_s,
+        "energy_evaluations": int(merged.evaluations), "total_s": total_s,
         "worker_startup_s": runner.startup_s, "worker_chunks": runner.worker_chunks,
+        "abandoned_chunks": runner.abandoned,
         "coverage": coverage_fraction(obj.mesh, palm_centres(hand, grasps), params.coverage_radius_m,
                                       params.coverage_samples, seed),
     })
     write_json(out_dir / SUMMARY_FILE, summary)
-    log.info("sample %s/%s: %d grasps from %d seeds in %d round(s), %.1f s (coverage %.2f)", obj.name,
-             hand.name, len(grasps), summary["seeds"], len(rounds), total_s, summary["coverage"])
+    log.info("sample %s/%s: %d grasps from %d seeds in %d chunk(s), %.1f s (coverage %.2f)", obj.name,
+             hand.name, len(grasps), summary["seeds"], len(chunks), total_s, summary["coverage"])
     return grasps

@@ -331,7 +331,7 @@ def test_l_grasp_charges_repulsive_points_the_hand_touches(allegro):
 SMALL = {
     "prepare": {"coacd_max_parts": 4, "coacd_mcts_iterations": 10, "coacd_resolution": 200,
                 "sdf_resolution": 32},
-    "sample": {"n_approach_points": 1, "n_steps": 40, "min_grasps": 8, "max_rounds": 1},
+    "sample": {"n_approach_points": 1, "n_steps": 40, "min_grasps": 8, "max_approach_points": 1},
     "optimize": {"max_iterations": 8},
 }
 

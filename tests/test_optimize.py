@@ -207,7 +207,7 @@ def test_recovers_a_demonstration_from_a_nearby_start(mug, hand_name, tmp_path):
     from pipeline.sample import sample_grasps
 
     hand = load_hand(hand_name)
-    sample_params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_rounds=1)
+    sample_params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_approach_points=8)
     demos = thumb_touching_demos(mug, hand, grasp_qpos(hand, sample_grasps(mug, hand, tmp_path, sample_params, 0)), 10)
     params = dataclasses.replace(OptimizeParams(), attract_tolerance_m=0.005, repulse_distance_m=0.005)
     geometry = HandGeometry.from_hand(hand, params)

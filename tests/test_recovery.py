@@ -50,7 +50,7 @@ def mug(tmp_path_factory):
 def barrett_demos(mug, tmp_path_factory):
     """Barrett grasps of the mug from the sample stage (within its 2 mm bound), (8, nq)."""
     hand = load_hand("barrett")
-    params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_rounds=1)
+    params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=1, max_approach_points=8)
     grasps = sample_grasps(mug, hand, tmp_path_factory.mktemp("D"), params, seed=0)
     return hand, thumb_touching_demos(mug, hand, grasp_qpos(hand, grasps), 8)
 

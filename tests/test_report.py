@@ -55,7 +55,7 @@ def small_params() -> Params:
     return dataclasses.replace(
         params,
         sample=dataclasses.replace(params.sample, n_approach_points=6, n_steps=40, min_grasps=MAX_GRASPS,
-                                   max_rounds=1),
+                                   max_approach_points=6),
         optimize=dataclasses.replace(params.optimize, max_iterations=10),
         rank=dataclasses.replace(params.rank, top_k=3))
 

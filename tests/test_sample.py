@@ -470,15 +470,14 @@ def test_default_D_has_2048_grasps_per_hand(prepared, hand, tmp_path):
 
 
 @pytest.mark.slow
-def test_default_D_reaches_2048_when_top_up_rounds_are_needed(tmp_path):
-    """The mug with Barrett: its first round yields ~1300 grasps, so D is topped up. Top-up rounds
-    of one approach point each (the yield said one was missing) once found none, and D ended at
-    2034 grasps after all ``max_rounds``."""
+def test_default_D_reaches_2048_when_further_chunks_are_needed(tmp_path):
+    """The mug with Barrett: its first 64 approach points yield ~1300 grasps, so further chunks
+    are seeded until D holds 2048 (round-based top-ups once ended at 2034 grasps)."""
     prepare_object(bundled_mesh("mug"), "mug", tmp_path / "mug", PrepareParams())
     mug, hand = PreparedObject.load(tmp_path / "mug"), load_hand("barrett")
     grasps = sample_grasps(mug, hand, tmp_path / "sample", SampleParams(), seed=0, workers=2)
     summary = json.loads((tmp_path / "sample" / "sample.json").read_text())
-    assert summary["rounds"] >= 2, "the case needs a top-up round; pick another object or hand"
+    assert summary["approach_points"] > SampleParams().n_approach_points, "the case needs further chunks"
     check_grasp_set(mug, hand, grasps, SampleParams().min_grasps, audit=40)
 
 
@@ -520,7 +519,7 @@ def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypa
     import pipeline.sample as sample_module
 
     hand = load_hand("barrett")
-    params = dataclasses.replace(SampleParams(), n_approach_points=8, min_grasps=40, n_steps=15)
+    params = dataclasses.replace(SampleParams(), n_approach_points=8, chunk_points=4, min_grasps=40, n_steps=15)
     alone = sample_grasps(prepared, hand, tmp_path / "one", params, seed=5, workers=1)
     shared = sample_grasps(prepared, hand, tmp_path / "shared", params, seed=5, workers=2)
     monkeypatch.setattr(sample_module, "_LEAD_TAKES_CHUNKS", False)
@@ -538,22 +537,50 @@ def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypa
         for key in ("seeds", "candidates", "energy_evaluations", "rejected_penetration", "rejected_few_contacts"):
             assert summary[key] == once[key], (folder, key)
     summary = json.loads((tmp_path / "worker" / "sample.json").read_text())
-    assert summary["worker_chunks"] == summary["rounds"] * params.seed_chunks  # the worker ran them all
+    assert summary["worker_chunks"] == summary["chunks"] > 1  # the worker ran them all
     assert summary["worker_startup_s"] > 0.0 and once["worker_chunks"] == 0
 
 
-def test_seed_chunks_split_every_round_into_fixed_streams():
-    """Chunk sizes cover the round's points; streams depend on seed, round and chunk only."""
-    from pipeline.sample import _chunk_sizes, _chunk_streams
+def test_a_chunk_that_D_stops_needing_is_abandoned(prepared):
+    """``needed`` turning False part-way abandons the chunk (None); asked and always True, it
+    changes nothing in the chunk's grasps."""
+    from pipeline.sample import _ChunkPlan, _run_chunk_with
 
-    assert _chunk_sizes(80, 4) == [20, 20, 20, 20]
-    assert _chunk_sizes(3, 4) == [1, 1, 1] and sum(_chunk_sizes(37, 4)) == 37
-    first = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 1, 4, 4)]
-    again = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 1, 4, 4)]
-    other_round = [np.random.default_rng(s).random(3) for s in _chunk_streams(0, 2, 4, 4)]
+    params = dataclasses.replace(SampleParams(), n_steps=10)
+    sampler, plan = GraspSampler(prepared, load_hand("barrett"), params), _ChunkPlan.of(params)
+    task = (3, 2, plan.stream(0, 3))
+    plain, asked = _run_chunk_with(sampler, task), _run_chunk_with(sampler, task, lambda: True)
+    assert len(plain.energy) > 0 and np.array_equal(plain.palm_pos, asked.palm_pos)
+    assert np.array_equal(plain.energy, asked.energy) and plain.counts == asked.counts
+    calls = []
+    assert _run_chunk_with(sampler, task, lambda: calls.append(1) or len(calls) < 5) is None
+    assert len(calls) == 5  # stopped at the first "no", during the annealing
+
+
+def test_chunk_plan_seeds_the_first_points_then_chunks_until_D_is_complete():
+    """The first n_approach_points run in any case, in even chunks of at most chunk_points; D
+    is the shortest run of chunks from the first reaching min_grasps, whatever finished out
+    of order; streams depend on the seed and the chunk only."""
+    from pipeline.sample import _ChunkPlan
+
+    params = dataclasses.replace(SampleParams(), n_approach_points=40, chunk_points=16, min_grasps=100,
+                                 max_approach_points=90)
+    plan = _ChunkPlan.of(params)
+    assert plan.sizes == (14, 13, 13, 16, 16, 16, 2) and plan.first == 3 and sum(plan.sizes) == 90
+    assert plan.bound({}) == len(plan.sizes)  # nothing known: every chunk may be needed
+    assert plan.bound({0: 60, 1: 30}) == len(plan.sizes)  # chunk 2 may give too few
+    assert plan.bound({0: 60, 1: 60}) == 3  # the first 3 run in any case, and they are enough
+    assert plan.bound({0: 10, 1: 10, 2: 10, 4: 90}) == 5  # chunk 3 may still be needed, 5 not
+    assert plan.bound({0: 10, 1: 10, 2: 10, 3: 0, 4: 90}) == 5
+    assert plan.bound({0: 10, 1: 10, 2: 10, 3: 80, 4: 90}) == 4
+    small = _ChunkPlan.of(dataclasses.replace(SampleParams(), n_approach_points=3, max_approach_points=3))
+    assert small.sizes == (3,) and small.first == 1
+    first = [np.random.default_rng(plan.stream(0, k)).random(3) for k in range(4)]
+    again = [np.random.default_rng(plan.stream(0, k)).random(3) for k in range(4)]
+    other_seed = [np.random.default_rng(plan.stream(1, k)).random(3) for k in range(4)]
     assert all(np.array_equal(a, b) for a, b in zip(first, again))
-    assert not any(np.array_equal(a, b) for a, b in zip(first, other_round))
-    assert not np.array_equal(first[0], first[1])
+    assert not any(np.array_equal(a, b) for a, b in zip(first, other_seed))
+    assert len({tuple(f) for f in first}) == 4
 
 
 def test_auto_close_brings_fingers_to_the_surface(prepared):
@@ -642,9 +669,11 @@ def test_patched_points_give_the_same_clearance(prepared, hand_name):
 
 
 def test_penetration_back_off_keeps_more_grasps_within_the_bound(prepared, tmp_path):
-    """Opening the fingers that end too deep rescues grasps; the rescued D still meets the bounds."""
+    """Opening the fingers that end too deep rescues grasps; the rescued D still meets the bounds.
+    (Without spare states: a chain would otherwise replace a lost grasp by its next state.)"""
     hand = load_hand("human20")
-    one_round = dataclasses.replace(SampleParams(), n_approach_points=12, min_grasps=1, max_rounds=1)
+    one_round = dataclasses.replace(SampleParams(), n_approach_points=12, min_grasps=1, max_approach_points=12,
+                                    spare_per_seed=0)
     without = sample_grasps(prepared, hand, tmp_path / "without",
                             dataclasses.replace(one_round, penetration_backoffs=0), seed=2)
     with_back_off = sample_grasps(prepared, hand, tmp_path / "with", one_round, seed=2)

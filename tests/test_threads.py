@@ -59,7 +59,8 @@ def test_optimize_workers_run_one_blas_thread(bottle):
 def test_sample_workers_run_one_blas_thread(bottle):
     payload = (sample_module._portable_object(bottle), load_hand("barrett"), SampleParams())
     with payload_file(payload) as path:
-        assert threads_in_a_worker(sample_module._init_worker, path) == 1
+        bound = multiprocessing.get_context("spawn").Value("q", 0, lock=False)
+        assert threads_in_a_worker(sample_module._init_worker, path, bound) == 1
 
 
 def test_worker_payload_file_loads_back_and_is_removed_even_after_an_error():

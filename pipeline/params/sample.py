@@ -29,30 +29,25 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class SampleParams:
-    n_approach_points: int = 80
-    """Approach points of the first round, sampled uniformly on the surface; seeds = points x
-    rolls x distances: 80 x 4 x 4 = 1280 seeds, 2 grasps each, 2560 candidates, so the first
-    round alone reaches ``min_grasps`` when at most 20 % are rejected."""
+    n_approach_points: int = 64
+    """Approach points seeded in any case, sampled uniformly on the surface; seeds = points x
+    rolls x distances. 64 x 4 x 4 seeds, 2 grasps each, are 2048 candidates: never more than
+    ``min_grasps`` needs, so the default never seeds more than the target asks for."""
     min_grasps: int = 2048
-    """Target size of D (issue: |D| >= 2048): while D is smaller, another round seeds as many
-    new approach points as the yield so far says are missing."""
-    max_rounds: int = 4
-    """Upper bound on the number of seeding rounds."""
-    top_up_factor: float = 1.5
-    """A top-up round seeds this many times the approach points that the yield so far (grasps
-    per point) says are missing: the yield of a few points varies widely (a point inside a
-    mug's handle may give none of its 32 grasps), and each further round costs its own
-    sequence of annealing steps (with 1.1, the mug needed a third round for a dozen grasps)."""
-    top_up_min_points: int = 8
-    """Fewest approach points of a top-up round. A round's cost is mostly its fixed number of
-    batched annealing steps, so 8 points cost about what 1 does; with 1 point, D of the mug
-    x Barrett once ended 14 grasps short after two top-up rounds that each found none."""
-    seed_chunks: int = 4
-    """Each round's approach points are split into this many chunks, each annealed, closed
-    and checked with its own random stream (spawned from the seed per round and chunk), in
-    as many processes as the stage is given workers. Fixed, not the worker count, so that D
-    does not depend on it; 4 keeps 2 processes busy (this one works while a worker starts)
-    while each chunk's batch (320 chains in the first round) stays large for numpy."""
+    """Target size of D (issue: |D| >= 2048): after the first ``n_approach_points``, further
+    chunks of ``chunk_points`` approach points are seeded while D holds fewer. D is the
+    shortest run of chunks, from the first, that reaches the target (at least the first
+    ``n_approach_points``), so it ends less than one chunk's grasps above it."""
+    chunk_points: int = 16
+    """Approach points per chunk. Each chunk is annealed, auto-closed and checked with its own
+    random stream (``np.random.SeedSequence(seed, spawn_key=(chunk,))``), by whichever of the
+    stage's processes is free, so chunks keep every worker busy with no wait between them, and
+    D does not depend on the number of workers. Smaller chunks overshoot ``min_grasps`` less
+    but batch fewer chains: wine glass x human20, 1 process, CPU seconds per approach point
+    0.146 / 0.111 / 0.096 / 0.090 for chunks of 4 / 8 / 16 / 32 points."""
+    max_approach_points: int = 1024
+    """Upper bound on the approach points seeded: an object and hand whose yield stays too low
+    ends here with a smaller D (and a warning)."""
     roll_angles_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     """Roll about the approach vector (paper)."""
     approach_distances_m: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03)
@@ -62,8 +57,8 @@ class SampleParams:
     spare_per_seed: int = 2
     """Further unique states each annealing run lists (GraspIt!'s planner keeps a list of best
     unique solutions): when one of a run's best ``keep_per_seed`` fails the checks, its
-    next-best states are tried, best first, while the round is short of grasps; a run still
-    gives at most ``keep_per_seed`` grasps."""
+    next-best states are tried, best first; a run still gives at most ``keep_per_seed``
+    grasps."""
     max_penetration_m: float = 0.002
     """Grasps whose hand penetrates the object deeper than this are rejected (issue: 2 mm)."""
     search_penetration_m: float = 0.0
