@@ -693,31 +693,31 @@ class HandPoints:
 def _trilinear(values: np.ndarray, coords: np.ndarray, mode: str, cval: float = 0.0) -> np.ndarray:
     """``ndimage.map_coordinates(values, coords.T, order=1, mode=mode, cval=cval)``, bitwise
     (:func:`_trilinear_channels` of the one grid)."""
-    return _trilinear_channels((values,), coords, mode, cval)[:, 0]
+    return _trilinear_channels(values[..., None], coords, mode, cval)[:, 0]
 
 
-def _trilinear_channels(grids: tuple[np.ndarray, ...], coords: np.ndarray, mode: str,
-                        cval: float = 0.0) -> np.ndarray:
-    """(N, C) ``ndimage.map_coordinates(grid, coords.T, order=1, mode=mode, cval=cval)`` of each
-    of C grids of one shape, bitwise.
+def _trilinear_channels(grid: np.ndarray, coords: np.ndarray, mode: str, cval: float = 0.0) -> np.ndarray:
+    """(N, C) ``ndimage.map_coordinates(grid[..., c], coords.T, order=1, mode=mode, cval=cval)``
+    of each of the C channels of a grid, bitwise.
 
-    Points strictly inside the grid's cells go to the compiled kernel (the same arithmetic,
-    several times faster, the cell's weights found once for all grids: the sampler's energy
-    reads the distance and its three gradient channels at every annealing step); the others
-    -- on or beyond a face, where the mode decides -- to scipy.
+    The compiled kernel evaluates the points inside the grid, on its faces and (in 'constant'
+    mode) beyond it, with scipy's arithmetic and the cell's weights found once for all
+    channels (the sampler's energy reads the distance and its three gradient channels at
+    every annealing step); scipy answers the others.
 
     Args:
-        grids: C (nx, ny, nz) float64 C-contiguous grids.
+        grid: (nx, ny, nz, C) float64 grid, C-contiguous.
         coords: (N, 3) grid coordinates.
     """
     if not sample_kernels.AVAILABLE:
-        return np.stack([ndimage.map_coordinates(g, coords.T, order=1, mode=mode, cval=cval) for g in grids], axis=1)
+        return np.stack([ndimage.map_coordinates(grid[..., c], coords.T, order=1, mode=mode, cval=cval)
+                         for c in range(grid.shape[-1])], axis=1)
     coords = np.ascontiguousarray(coords, dtype=np.float64)
-    values, edge = sample_kernels.grid_channels(tuple(grids), coords)
+    values, edge = sample_kernels.grid_channels(grid, coords, mode == "constant", float(cval))
     if edge.any():
         at = coords[edge].T
-        for channel, g in enumerate(grids):
-            values[edge, channel] = ndimage.map_coordinates(g, at, order=1, mode=mode, cval=cval)
+        for channel in range(grid.shape[-1]):
+            values[edge, channel] = ndimage.map_coordinates(grid[..., channel], at, order=1, mode=mode, cval=cval)
     return values
 
 
@@ -770,7 +770,9 @@ class GridQuery:
         self.origin = np.asarray(sdf.origin, dtype=float)
         self.spacing = float(sdf.spacing)
         self.band = float(getattr(sdf, "exact_band_cells", 0.0)) * self.spacing
-        self.gradients = [np.ascontiguousarray(g) for g in np.gradient(self.values, self.spacing)]
+        # The distance and its three gradient channels side by side (query reads all four).
+        self.channels = np.ascontiguousarray(np.stack([self.values, *np.gradient(self.values, self.spacing)], axis=-1))
+        self.gradients = [self.channels[..., axis] for axis in (1, 2, 3)]
         self.upper_index = np.array(self.values.shape, dtype=float) - 1.0
 
     def distance(self, points: np.ndarray, far: float, exact_band: bool = True) -> np.ndarray:
@@ -823,7 +825,7 @@ class GridQuery:
         u = (points - self.origin) / self.spacing
         clamped = np.clip(u, 0.0, self.upper_index)
         off = np.any(clamped != u, axis=1)
-        channels = _trilinear_channels((self.values, *self.gradients), clamped, "nearest")
+        channels = _trilinear_channels(self.channels, clamped, "nearest")
         dist, grad = channels[:, 0], channels[:, 1:]
         norm = np.linalg.norm(grad, axis=1)
         grad /= np.maximum(norm, 1e-12)[:, None]

@@ -6,8 +6,9 @@ per point; :func:`grid_channels` evaluates the same trilinear interpolation for 
 well inside the grid with the same arithmetic in the same order -- weights ``1 - f`` and
 ``1 - (1 - f)`` (scipy's spline weights for order 1), each corner's value multiplied by its
 x, y, z weights in turn and summed from 0.0 in scipy's corner order -- so the answers are
-bitwise scipy's (tests/test_sample.py compares them). Points near or beyond the grid's
-faces are flagged for the caller to pass to scipy.
+bitwise scipy's (tests/test_sample.py compares them), on the grid's faces and beyond it in
+scipy's 'constant' mode too. Other points beyond the grid are flagged for the caller to pass
+to scipy.
 """
 
 from __future__ import annotations
@@ -58,36 +59,47 @@ def cell_slack(coords):
 
 
 @_compile
-def grid_channels(grids, coords):
-    """Trilinear interpolation of grids of one shape at grid coordinates, scipy's order-1
-    arithmetic for each: the cell's weights are found once per point for all of them (the
-    sampler's energy reads the distance and its three gradient channels at every step).
+def grid_channels(grid, coords, beyond_is_cval, cval):
+    """Trilinear interpolation of a grid of C channels at grid coordinates, scipy's order-1
+    arithmetic for each channel. The cell's weights are found once per point for all channels,
+    and a node's channels lie side by side in memory: the sampler's energy reads the distance
+    and its three gradient channels at every annealing step.
+
+    On the grid's upper faces (a coordinate equal to n - 1) the point is taken in the last
+    cell with weight 1 on its far corner: scipy's terms for the cell beyond carry weight 0, so
+    the sum is the same.
 
     Args:
-        grids: tuple of C (nx, ny, nz) float64 grids.
+        grid: (nx, ny, nz, C) float64, C-contiguous; nx, ny, nz >= 2.
         coords: (N, 3) grid coordinates ((point - origin) / spacing).
+        beyond_is_cval: scipy's 'constant' mode: a point beyond the grid (a coordinate below 0
+            or above n - 1) gets ``cval`` in every channel.
+        cval: that value.
 
     Returns:
-        values (N, C) interpolated, and edge (N,) bool: True where a point is not strictly
-        inside the grid's cells (0 <= coordinate < n - 1 on every axis); there ``values`` is
-        not set and the caller asks scipy.
+        values (N, C) interpolated, and edge (N,) bool: True where a point lies beyond the grid
+        in another mode, or has a NaN coordinate; there ``values`` is not set and the caller
+        asks scipy.
     """
     n = coords.shape[0]
-    nx, ny, nz = grids[0].shape
-    out = np.empty((n, len(grids)))
+    nx, ny, nz, channels = grid.shape
+    out = np.empty((n, channels))
     edge = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         cx, cy, cz = coords[i, 0], coords[i, 1], coords[i, 2]
-        if not (cx >= 0.0 and cy >= 0.0 and cz >= 0.0 and cx < nx - 1 and cy < ny - 1 and cz < nz - 1):
-            edge[i] = True
+        if not (cx >= 0.0 and cy >= 0.0 and cz >= 0.0 and cx <= nx - 1 and cy <= ny - 1 and cz <= nz - 1):
+            if beyond_is_cval and cx == cx and cy == cy and cz == cz:
+                for channel in range(channels):
+                    out[i, channel] = cval
+            else:
+                edge[i] = True
             continue
-        fx, fy, fz = math.floor(cx), math.floor(cy), math.floor(cz)
+        fx, fy, fz = min(math.floor(cx), nx - 2.0), min(math.floor(cy), ny - 2.0), min(math.floor(cz), nz - 2.0)
         ix, iy, iz = int(fx), int(fy), int(fz)
         tx, ty, tz = cx - fx, cy - fy, cz - fz
         wx0, wy0, wz0 = 1.0 - tx, 1.0 - ty, 1.0 - tz
         wx1, wy1, wz1 = 1.0 - wx0, 1.0 - wy0, 1.0 - wz0
-        for channel in range(len(grids)):
-            values = grids[channel]
+        for channel in range(channels):
             total = 0.0
             for a in range(2):
                 wx = wx0 if a == 0 else wx1
@@ -95,7 +107,7 @@ def grid_channels(grids, coords):
                     wy = wy0 if b == 0 else wy1
                     for c in range(2):
                         wz = wz0 if c == 0 else wz1
-                        total += values[ix + a, iy + b, iz + c] * wx * wy * wz
+                        total += grid[ix + a, iy + b, iz + c, channel] * wx * wy * wz
             out[i, channel] = total
     return out, edge
 

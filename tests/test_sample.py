@@ -305,14 +305,14 @@ def test_compiled_distance_and_gradient_pass_is_bitwise_scipy(prepared, monkeypa
     coords = rng.uniform(-1.5, shape + 0.5, size=(100_000, 3))
     coords[:2000] = np.round(coords[:2000])
     coords[2000:2100] = shape - 1.0
-    channels = _trilinear_channels((grid.values, *grid.gradients), coords, "nearest")
+    channels = _trilinear_channels(grid.channels, coords, "nearest")
     dist, grad = channels[:, 0], channels[:, 1:]
     assert np.array_equal(dist, ndimage.map_coordinates(grid.values, coords.T, order=1, mode="nearest"))
     for axis, channel in enumerate(grid.gradients):
         assert np.array_equal(grad[:, axis], ndimage.map_coordinates(channel, coords.T, order=1, mode="nearest"))
     assert np.abs(grad).max() > 0.5  # real gradients, not an empty grid
     monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
-    numpy_channels = _trilinear_channels((grid.values, *grid.gradients), coords, "nearest")
+    numpy_channels = _trilinear_channels(grid.channels, coords, "nearest")
     assert np.array_equal(numpy_channels[:, 0], dist) and np.array_equal(numpy_channels[:, 1:], grad)
 
 
