@@ -908,6 +908,9 @@ class GraspSampler:
         self.grid = GridQuery(obj.sdf) if has_grid else None
         # Beyond this distance from the object's box a point can be neither touching nor inside.
         self.clearance_cap = 2.0 * max(params.contact_distance_m, params.max_penetration_m) + 0.005
+        # The largest over-estimate of the grid's trilinear distance (1-Lipschitz distance,
+        # exact nodes near the surface): half a cell's diagonal, plus the nodes' float32 rounding.
+        self.grid_slack_m = 0.5 * math.sqrt(3.0) * self.grid.spacing + 1e-6 if self.grid is not None else 0.0
 
         # DOFs that move each body: a DOF drives a body when it drives a joint on its path.
         coupling = np.asarray(hand.coupling_matrix, dtype=float)  # (J, K)
@@ -1068,11 +1071,12 @@ class GraspSampler:
         return dist, dist
 
     def body_clearance(self, xpos: np.ndarray, xmat: np.ndarray, points: HandPoints,
-                       exact_band: bool = True, bodies: np.ndarray | None = None) -> np.ndarray:
+                       exact_band: bool = True, bodies: np.ndarray | None = None,
+                       cap: float | None = None) -> np.ndarray:
         """Smallest signed distance to the object of each body's surface points, capped.
 
-        A geom whose bounding sphere lies farther than ``clearance_cap`` from the object can be
-        neither in contact nor penetrating: its points are not queried (most geoms, most of
+        A geom patch whose bounding sphere lies farther than the cap from the object can be
+        neither in contact nor penetrating: its points are not queried (most patches, most of
         the time).
 
         Args:
@@ -1080,28 +1084,34 @@ class GraspSampler:
             points: the hand surface points to measure.
             exact_band: ObjectSDF's exact answers near the surface (False: the grid alone).
             bodies: optional (B, nb) mask of the bodies the caller needs; the others get the cap.
+            cap: metres; distances at or above it are reported as it (default
+                ``clearance_cap``). Patches are culled by the grid's distance of their centre,
+                which may over-estimate by up to ``grid_slack_m``: the answers are exact below
+                ``cap - grid_slack_m``, so a caller that only compares with a smaller distance
+                than the default's passes that plus ``grid_slack_m`` (fewer patches measured).
 
         Returns:
-            (B, nb) metres (negative: the body penetrates), at most ``clearance_cap``; bodies
-            without points (or not asked for) get the cap.
+            (B, nb) metres (negative: the body penetrates), at most the cap; bodies without
+            points (or not asked for) get the cap.
         """
+        cap = self.clearance_cap if cap is None else float(cap)
         batch = len(xpos)
         if batch == 0:  # every seed of a round rejected: nothing to measure
-            return np.full((0, len(self.kin.body_ids)), self.clearance_cap)
+            return np.full((0, len(self.kin.body_ids)), cap)
         rot = xmat[:, points.body_index]  # (B, G, 3, 3)
         centres = xpos[:, points.body_index] + np.einsum("bgij,gj->bgi", rot, points.centre)
-        # The grid alone decides which geoms are near: its error (< 2 mm) is far below the
-        # margin ``clearance_cap`` that the test leaves.
+        # The grid alone decides which patches are near: its over-estimate (at most
+        # grid_slack_m) is within the margin that the cap leaves above the caller's distances.
         centre_dist = self._distance_lower_bound(centres.reshape(-1, 3), exact_band=False).reshape(batch, -1)
-        close = centre_dist < points.radius + self.clearance_cap  # (B, G)
+        close = centre_dist < points.radius + cap  # (B, G)
         if bodies is not None:
             close &= bodies[:, points.body_index]
-        clearance = np.full((batch, len(self.kin.body_ids)), self.clearance_cap)
+        clearance = np.full((batch, len(self.kin.body_ids)), cap)
         if sample_kernels.AVAILABLE:
             world, pair_row, pair_group, pair_start = sample_kernels.posed_group_points(
                 xpos, xmat, close, points.body_index, *points.flat_local)
             if len(world):
-                dist = np.minimum(self._distance_lower_bound(world, exact_band), self.clearance_cap)
+                dist = np.minimum(self._distance_lower_bound(world, exact_band), cap)
                 sizes = np.diff(pair_start)
                 _scatter(clearance, np.repeat(pair_row, sizes), np.repeat(points.body_index[pair_group], sizes),
                          dist, largest=False)
@@ -1113,7 +1123,7 @@ class GraspSampler:
         if sum(sizes) == 0:
             return clearance
         dist = np.minimum(self._distance_lower_bound(np.concatenate([w.reshape(-1, 3) for w in world]),
-                                                     exact_band), self.clearance_cap)
+                                                     exact_band), cap)
         ends = np.cumsum([0] + sizes)
         for g, rows in enumerate(rows_of):
             if rows.size:
@@ -1257,8 +1267,9 @@ class GraspSampler:
             xpos, xmat = self.kin.forward(palm_pos[rows], palm_mat[rows], self.hand.joints_from_dofs(trial))
             # Only links driven by a DOF still moving can stop one; the others are not measured.
             needed = (moving.astype(int) @ self.body_drives.T.astype(int)) > 0  # (R, nb)
-            clearance = self.body_clearance(xpos, xmat, self.closing_points,
-                                            bodies=needed)  # (R, nb)
+            # Only "touching" (below the contact distance) and "too deep" are asked.
+            clearance = self.body_clearance(xpos, xmat, self.closing_points, bodies=needed,
+                                            cap=p.contact_distance_m + self.grid_slack_m)  # (R, nb)
             touching = (clearance < p.contact_distance_m).astype(int) @ self.body_drives > 0  # (R, K)
             too_deep = (clearance < -p.search_penetration_m).astype(int) @ self.body_drives > 0
             overshoot = moving & too_deep
