@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
-import resource
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +31,7 @@ from benchmarks.common import markdown_table, write_report  # noqa: E402
 from pipeline.hands import bundled_hands, load_hand  # noqa: E402
 from pipeline.objects import PreparedObject, bundled_mesh, bundled_objects, prepare_object  # noqa: E402
 from pipeline.params import PrepareParams, SampleParams  # noqa: E402
-from pipeline.sample import GraspSampler, sample_grasps  # noqa: E402
+from pipeline.sample import GraspSampler, release_workers, sample_grasps  # noqa: E402
 
 OBJECT = "bottle"
 CONFIGS = 2048
@@ -95,19 +93,13 @@ def energy_rates(obj, hand) -> dict[str, float]:
 
 def stage_run(obj, hand, out: Path, workers: int = 1) -> dict:
     start, cpu_start = time.perf_counter(), time.process_time()
-    children_start = resource.getrusage(resource.RUSAGE_CHILDREN)
     grasps = sample_grasps(obj, hand, out, SampleParams(), seed=0, workers=workers)
     seconds = time.perf_counter() - start
-    # The stage returns while its started workers may still be exiting; once joined, their CPU
-    # time (start-up and exit included) is in RUSAGE_CHILDREN.
-    for child in multiprocessing.active_children():
-        child.join()
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    children_s = (children.ru_utime + children.ru_stime) - (children_start.ru_utime + children_start.ru_stime)
     summary = json.loads((out / "sample.json").read_text())
-    # CPU seconds of this process and its workers: less inflated than wall time when others
-    # share the cores.
-    summary.update({"wall_s": seconds, "cpu_s": time.process_time() - cpu_start + children_s,
+    # CPU seconds of this process and its workers (their reports for this call: start-up,
+    # when this call started them, and abandoned chunks included): less inflated than wall
+    # time when others share the cores.
+    summary.update({"wall_s": seconds, "cpu_s": time.process_time() - cpu_start + summary["worker_cpu_s"],
                     "grasps_per_s": len(grasps) / seconds, "grasps_set": grasps,
                     "max_penetration_mm": float(grasps.scores["penetration_mm"].max())})
     return summary
@@ -133,9 +125,16 @@ def load_line(start_load: tuple[float, float, float]) -> str:
             f"{os.cpu_count()} cores; above the core count every wall time here is inflated.\n\n")
 
 
-STAGE_HEADER = ["hand", "workers", "|D|", "wall s", "CPU s", "start-up s", "grasps/s", "evals/s", "seeds",
+STAGE_HEADER = ["hand", "workers", "worker", "|D|", "wall s", "CPU s", "start-up s", "grasps/s", "evals/s", "seeds",
                 "candidates", "chunks", "abandoned", "rej. penetration", "rej. self-collision", "rej. < 3 contacts",
                 "max penetration mm", "coverage 5 cm", "D as 1 worker"]
+
+
+def worker_state(summary: dict) -> str:
+    """How the run found its worker: started by it, or left running by an earlier run."""
+    if summary["workers"] == 1:
+        return "none"
+    return "running" if summary["workers_reused"] else "started"
 
 
 def stage_rows(obj, hand, root: Path) -> list[list]:
@@ -144,7 +143,7 @@ def stage_rows(obj, hand, root: Path) -> list[list]:
     for workers in (1, 2):
         s = stage_run(obj, hand, root / f"sample_{obj.name}_{hand.name}_{workers}", workers)
         first = first or s["grasps_set"]
-        rows.append([hand.name, workers, s["grasps"], s["wall_s"], s["cpu_s"], s["worker_startup_s"],
+        rows.append([hand.name, workers, worker_state(s), s["grasps"], s["wall_s"], s["cpu_s"], s["worker_startup_s"],
                      s["grasps_per_s"], s["energy_evaluations"] / s["wall_s"], s["seeds"], s["candidates"],
                      s["chunks"], s["abandoned_chunks"], s["rejected_penetration"], s["rejected_self_collision"],
                      s["rejected_few_contacts"], s["max_penetration_mm"], s["coverage"],
@@ -203,10 +202,14 @@ def main() -> None:
             + "\n\n## Whole stage (default parameters), 1 and 2 workers\n\n"
             "Each hand runs the stage with `workers=1` (this process alone) and `workers=2` (this "
             "process plus one spawned worker; the chunks go to whoever is free) back to back. "
-            "`wall s` includes the worker's start-up; `start-up s`: from starting the pool until "
-            "its worker had imported everything and built its sampler (this process samples "
-            "meanwhile). `CPU s`: this process plus its worker processes (other engineers' jobs "
-            "inflate wall time more than CPU time). `D as 1 worker`: bitwise the same grasps. "
+            "`worker`: `started` where the run started its worker (the first 2-worker run of this "
+            "process: `wall s` includes the worker's start-up, and `start-up s` is the time from "
+            "starting it until it had imported everything; this process samples meanwhile), "
+            "`running` where it found the worker of an earlier run (as every stage call of a "
+            "process after its first does; the worker only builds the call's sampler, on its "
+            "first chunk). `CPU s`: this process plus its worker's report for the run (other "
+            "engineers' jobs inflate wall time more than CPU time). `D as 1 worker`: bitwise the "
+            "same grasps. "
             "`evals/s` counts the contact-energy evaluations of D's chunks over the run's wall "
             "time; `abandoned`: chunks stopped part-way because D stopped needing them (the "
             "other process completed D meanwhile; their work is in `CPU s` only); "
@@ -224,25 +227,38 @@ def main() -> None:
             for name in bundled_objects():
                 sweep_obj = obj if name == OBJECT else prepare(name, root)
                 for hand_name in hands:
+                    # Once with a worker this run starts, once with it running (the next call's
+                    # case): the same D.
+                    release_workers()
+                    cold = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}_cold",
+                                     args.workers)
                     s = stage_run(sweep_obj, load_hand(hand_name), root / f"sweep_{name}_{hand_name}",
                                   args.workers)
-                    rows.append([name, hand_name, s["grasps"], s["wall_s"], s["cpu_s"], s["seeds"],
+                    rows.append([name, hand_name, s["grasps"], cold["wall_s"], s["wall_s"], s["cpu_s"],
+                                 "yes" if same_grasps(cold["grasps_set"], s["grasps_set"]) else "NO", s["seeds"],
                                  s["chunks"], s["abandoned_chunks"], s["rejected_penetration"], s["rejected_few_contacts"],
                                  s["max_penetration_mm"], s["coverage"]])
-                    print(name, hand_name, s["grasps"], f"{s['wall_s']:.1f} s ({s['cpu_s']:.1f} s CPU)",
-                          flush=True)
+                    print(name, hand_name, s["grasps"], f"{cold['wall_s']:.1f} s started, {s['wall_s']:.1f} s "
+                          f"running ({s['cpu_s']:.1f} s CPU)", flush=True)
             wanted = SampleParams().min_grasps
             reached = sum(row[2] >= wanted for row in rows)
-            fast = sum(row[3] < 10.0 for row in rows)
+            fast_cold = sum(row[3] < 10.0 for row in rows)
+            fast = sum(row[4] < 10.0 for row in rows)
             body = (load_line(start_load) + f"|D| >= {wanted} on {reached} of {len(rows)} object x hand; "
-                    f"under 10 s (the goal) on {fast} of {len(rows)}.\n\n"
+                    f"under 10 s (the goal) on {fast} of {len(rows)} with the worker running, and on "
+                    f"{fast_cold} of {len(rows)} where the call started it.\n\n"
                     f"Every bundled object x hand, default `SampleParams`, seed 0, "
-                    f"`workers={args.workers}` (CPU s: this process and its workers). The stage rejects "
+                    f"`workers={args.workers}`, twice: `wall s started`: the call starts its worker "
+                    "(a process's first stage call; the wall time includes the worker's start-up); "
+                    "`wall s running`: the worker of the call before is running (every later call "
+                    "of the process; `CPU s` is this run's, this process and its worker). `same D`: "
+                    "the two runs gave bitwise the same grasps. The stage rejects "
                     "grasps that may be deeper than 2 mm (the check proves the bound on the continuous surfaces: cells of "
                     "the hand geoms and of the object whose samples leave room for a deeper point are split and measured "
                     "again), self-colliding, or touching "
                     "the object (within 5 mm) with fewer than 3 links.\n\n"
-                    + markdown_table(["object", "hand", "|D|", "wall s", "CPU s", "seeds", "chunks", "abandoned",
+                    + markdown_table(["object", "hand", "|D|", "wall s started", "wall s running", "CPU s",
+                                      "same D", "seeds", "chunks", "abandoned",
                                       "rej. penetration", "rej. < 3 contacts",
                                       "max penetration mm", "coverage 5 cm"], rows))
             print(write_report("sample_sweep", "Sample: every bundled object and hand", body))

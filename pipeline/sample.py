@@ -24,7 +24,8 @@ Approach points are seeded in chunks (``chunk_points``), each with its own rando
 free takes the next chunk: this process and, with ``workers`` > 1, spawned worker processes,
 while D may still need it. D is the shortest run of chunks from the first that reaches
 ``min_grasps``, merged in chunk order: the same inputs and seed give bitwise the same D,
-whatever the number of workers.
+whatever the number of workers. The worker processes stay for the process's later stage
+calls (:func:`release_workers` stops them).
 """
 
 from __future__ import annotations
@@ -1954,18 +1955,20 @@ def _run_chunk_with(sampler: GraspSampler, task: tuple[int, int, np.random.SeedS
 
 _LEAD_TAKES_CHUNKS = True  # False (tests): the workers run every chunk
 
+# In a worker process: the sampler of the stage call it last served, and the lead's shared
+# [call, bound] (a chunk runs on while its call is the current one and it is below the bound).
 _WORKER_SAMPLER: GraspSampler | None = None
-_WORKER_BOUND: Any = None  # the lead's shared ChunkPlan bound (multiprocessing Value)
-_WORKER_READY_AT = 0.0  # time.time() when this worker's sampler was built
+_WORKER_CALL = -1
+_WORKER_SHARED: Any = None
+_WORKER_READY_AT = 0.0  # time.time() when this worker had started
+_WORKER_CPU_REPORTED = 0.0  # this worker's CPU seconds reported with its earlier chunks
 
 
-def _init_worker(payload_path: str, bound: Any) -> None:
-    """Builds the worker's own sampler once (imports, numba cache load and the sampler's
-    tables are the workers' start-up cost) from the file of ``pipeline.workers.payload_file``."""
-    global _WORKER_SAMPLER, _WORKER_BOUND, _WORKER_READY_AT
+def _init_worker(shared: Any) -> None:
+    """A sampling worker's start-up: its imports (the modules of this function), one BLAS thread."""
+    global _WORKER_SHARED, _WORKER_READY_AT
     use_one_blas_thread()
-    obj, hand, params = load_payload(payload_path)
-    _WORKER_SAMPLER, _WORKER_BOUND = GraspSampler(obj, hand, params), bound
+    _WORKER_SHARED = shared
     _WORKER_READY_AT = time.time()
 
 
@@ -1975,9 +1978,83 @@ def _worker_ready() -> tuple[int, float]:
     return os.getpid(), _WORKER_READY_AT
 
 
-def _worker_chunk(task: tuple[int, int, np.random.SeedSequence]) -> _Chunk | None:
-    assert _WORKER_SAMPLER is not None
-    return _run_chunk_with(_WORKER_SAMPLER, task, lambda: task[0] < _WORKER_BOUND.value)
+def _worker_chunk(call: int, payload_path: str, task: tuple[int, int, np.random.SeedSequence]
+                  ) -> tuple[_Chunk | None, float]:
+    """One chunk of stage call ``call`` in a worker, which builds that call's sampler from the
+    file of ``pipeline.workers.payload_file`` on its first chunk of it.
+
+    Returns:
+        The chunk (None if abandoned), and this worker's CPU seconds since its last report.
+    """
+    global _WORKER_SAMPLER, _WORKER_CALL, _WORKER_CPU_REPORTED
+    if call != _WORKER_CALL:
+        _WORKER_SAMPLER = None  # the last call's tables go before the next ones are built
+        obj, hand, params = load_payload(payload_path)
+        _WORKER_SAMPLER, _WORKER_CALL = GraspSampler(obj, hand, params), call
+    result = _run_chunk_with(_WORKER_SAMPLER, task,
+                             lambda: _WORKER_SHARED[0] == call and task[0] < _WORKER_SHARED[1])
+    cpu = time.process_time()
+    spent, _WORKER_CPU_REPORTED = cpu - _WORKER_CPU_REPORTED, cpu
+    return result, spent
+
+
+class _WorkerPool:
+    """Spawned sampling workers, kept for this process's later stage calls (as joblib's
+    reusable executor keeps its workers): a call after the first finds them started, so it
+    does not pay their imports and compiled-kernel loading again (~1.2 s of each worker's
+    ~1.6 s start-up). Each call sends its own start-up file; a worker builds that call's
+    sampler on its first chunk of it and keeps it until the next call or its exit.
+    """
+
+    def __init__(self, processes: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        context = multiprocessing.get_context("spawn")
+        self.processes, self.owner = processes, os.getpid()
+        self.started_at = time.time()
+        self.shared = context.Array("q", 2, lock=False)  # [call, bound], written by the lead only
+        self.executor = ProcessPoolExecutor(max_workers=processes, mp_context=context,
+                                            initializer=_init_worker, initargs=(self.shared,))
+        # A worker takes its first chunk only once it has started (see _run_shared): a chunk
+        # handed to a starting worker would wait while the lead runs out of chunks.
+        self.ready = [self.executor.submit(_worker_ready) for _ in range(processes)]
+        self.calls = 0
+
+    def usable_for(self, processes: int) -> bool:
+        """Whether this pool serves a call with ``processes`` workers from this process."""
+        return (self.processes == processes and self.owner == os.getpid()
+                and not getattr(self.executor, "_broken", False))
+
+    def started(self) -> dict[int, float]:
+        """Process id -> start-up end (time.time()) of the workers known to have started."""
+        return dict(f.result() for f in self.ready if f.done() and not f.cancelled() and f.exception() is None)
+
+    def close(self, wait: bool) -> None:
+        self.executor.shutdown(wait=wait, cancel_futures=True)
+
+
+_POOL: _WorkerPool | None = None
+
+
+def _worker_pool(processes: int) -> tuple[_WorkerPool, bool]:
+    """This process's sampling pool with ``processes`` workers, and whether it was just started."""
+    global _POOL
+    if _POOL is not None and _POOL.usable_for(processes):
+        return _POOL, False
+    if _POOL is not None and _POOL.owner == os.getpid():
+        _POOL.close(wait=False)
+    _POOL = _WorkerPool(processes)
+    return _POOL, True
+
+
+def release_workers() -> None:
+    """Stops this process's sampling workers (the next stage call with workers > 1 starts
+    new ones); they also stop when the process exits."""
+    global _POOL
+    if _POOL is not None and _POOL.owner == os.getpid():
+        _POOL.close(wait=True)
+    _POOL = None
 
 
 def _portable_object(obj: Any) -> Any:
@@ -1987,67 +2064,56 @@ def _portable_object(obj: Any) -> Any:
     return obj
 
 
+_CALLS = itertools.count()  # stage calls of this process: the workers' key of their sampler
+
+
 class _ChunkRunner:
     """Runs the chunks of a plan until D is complete: here, and with ``workers`` > 1 also in
-    ``workers - 1`` spawned processes, started on entering the context. Whoever is free takes
-    the next chunk that D may still need (this process works meanwhile, so the workers'
-    start-up overlaps useful work), and a chunk that D stops needing while it runs is
-    abandoned. D's chunks are merged in their order, so the result does not depend on who ran
-    which chunk.
+    ``workers - 1`` spawned processes (:class:`_WorkerPool`, started on entering the context
+    unless an earlier call left them). Whoever is free takes the next chunk that D may still
+    need (this process works meanwhile, so the workers' start-up overlaps useful work), and a
+    chunk that D stops needing while it runs is abandoned. D's chunks are merged in their
+    order, so the result does not depend on who ran which chunk.
     """
 
     def __init__(self, obj: Any, hand: Any, params: SampleParams, workers: int, plan: _ChunkPlan, seed: int):
         self.payload = (_portable_object(obj), hand, params)
         self.workers, self.plan, self.seed = max(1, int(workers)), plan, seed
         self.sampler: GraspSampler | None = None  # this process's own (see run)
-        self.pool = None
-        self._payload = contextlib.ExitStack()  # the workers' start-up file, removed on exit
-        self.ready: list = []  # futures of the workers' start-up pings
-        self.started_at = 0.0
+        self.pool: _WorkerPool | None = None
+        self.new_pool = False  # whether this call started the workers
+        self.call = next(_CALLS)
+        self.payload_path = ""
+        self._payload = contextlib.ExitStack()  # this call's start-up file, removed on exit
         self.results: dict[int, _Chunk] = {}
         self.bound = len(plan.sizes)  # the first chunk D cannot need (plan.bound of the results)
-        self.shared_bound: Any = None  # the same, for the workers
         self.worker_ran: set[int] = set()  # chunks the workers finished
+        self.worker_cpu_s = 0.0  # CPU seconds the workers reported for this call
         self.abandoned = 0  # chunks stopped because D stopped needing them
         self._lock = threading.Lock()
         self._next = 0  # the next chunk to hand out
 
     def __enter__(self) -> "_ChunkRunner":
         if self.workers > 1 and len(self.plan.sizes) > 1:
-            self._start_pool()
+            self.pool, self.new_pool = _worker_pool(self.workers - 1)
+            self.pool.shared[1] = self.bound
+            self.pool.shared[0] = self.call
+            self.payload_path = self._payload.enter_context(payload_file(self.payload))
         return self
 
     def __exit__(self, *exc) -> None:
         with self._payload:
             if self.pool is not None:
-                # Workers that have started need nothing more: they exit on their own (a few
-                # tenths of a second of teardown nobody has to wait for). One still starting
-                # would read the start-up file, which is removed next, so it is waited for.
-                self.pool.shutdown(wait=len(self._started_workers()) < self.workers - 1, cancel_futures=True)
-
-    def _start_pool(self) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        context = multiprocessing.get_context("spawn")
-        self.started_at = time.time()
-        path = self._payload.enter_context(payload_file(self.payload))
-        self.shared_bound = context.Value("q", self.bound, lock=False)  # written by this process only
-        self.pool = ProcessPoolExecutor(max_workers=self.workers - 1, mp_context=context,
-                                        initializer=_init_worker, initargs=(path, self.shared_bound))
-        # A worker takes its first chunk only once it has started (see _run_shared): a chunk
-        # handed to a starting worker would wait while this process runs out of chunks.
-        self.ready = [self.pool.submit(_worker_ready) for _ in range(self.workers - 1)]
-
-    def _started_workers(self) -> dict[int, float]:
-        """Process id -> start-up end (time.time()) of the workers known to have started."""
-        return dict(f.result() for f in self.ready if f.done() and not f.cancelled() and f.exception() is None)
+                self.pool.shared[1] = 0  # nothing of this call runs on
+                if exc[0] is not None:
+                    release_workers()  # after an error the workers start afresh next time
 
     @property
     def startup_s(self) -> float:
-        """Seconds from starting the pool until its last started worker was ready (0: none was)."""
-        ready_at = self._started_workers().values()
-        return max(ready_at) - self.started_at if ready_at else 0.0
+        """Seconds from starting the workers until the last of them was ready, if this call
+        started them (0: they were already running, or none had started)."""
+        ready_at = self.pool.started().values() if self.pool is not None and self.new_pool else ()
+        return max(ready_at) - self.pool.started_at if ready_at else 0.0
 
     @property
     def worker_chunks(self) -> int:
@@ -2074,15 +2140,15 @@ class _ChunkRunner:
             if by_worker:
                 self.worker_ran.add(chunk)
             self.bound = self.plan.bound({k: r.counts["grasps"] for k, r in self.results.items()})
-            if self.shared_bound is not None:
-                self.shared_bound.value = self.bound
+            if self.pool is not None:
+                self.pool.shared[1] = self.bound
 
     def _stop(self) -> None:
         """No further chunks are handed out, and running ones are abandoned (after an error)."""
         with self._lock:
             self.bound = 0
-            if self.shared_bound is not None:
-                self.shared_bound.value = 0
+            if self.pool is not None:
+                self.pool.shared[1] = 0
 
     def run(self, sampler: GraspSampler) -> list[_Chunk]:
         """Runs chunks until D is complete, this process with ``sampler``; returns D's chunks
@@ -2117,11 +2183,11 @@ class _ChunkRunner:
             finished: queue.Queue = queue.Queue()
 
             def submit(chunk: int) -> None:
-                self.pool.submit(_worker_chunk, self._task(chunk)).add_done_callback(
-                    lambda future: finished.put((chunk, future)))
+                self.pool.executor.submit(_worker_chunk, self.call, self.payload_path, self._task(chunk)
+                                          ).add_done_callback(lambda future: finished.put((chunk, future)))
 
             active = 0
-            for ready in self.ready:
+            for ready in self.pool.ready:
                 # Wait for the worker's start-up, unless this process has taken every chunk.
                 while not ready.done() and self._next < self.bound:
                     concurrent.futures.wait([ready], timeout=0.02)
@@ -2134,7 +2200,9 @@ class _ChunkRunner:
                 chunk, future = finished.get()
                 active -= 1
                 try:
-                    self._finish(chunk, future.result(), by_worker=True)
+                    result, cpu_s = future.result()
+                    self.worker_cpu_s += cpu_s
+                    self._finish(chunk, result, by_worker=True)
                 except BaseException as error:  # re-raised by the caller's thread
                     errors.append(error)
                     self._stop()
@@ -2142,8 +2210,6 @@ class _ChunkRunner:
                 if (chunk := self._claim()) is not None:
                     submit(chunk)
                     active += 1
-            # Nothing more for the workers: they may begin their exit while this process works.
-            self.pool.shutdown(wait=False)
 
         feeder = threading.Thread(target=feed, name="sample-chunk-feeder", daemon=True)
         feeder.start()
@@ -2241,7 +2307,8 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     summary.update(merged.counts)
     summary.update({
         "energy_evaluations": int(merged.evaluations), "total_s": total_s,
-        "worker_startup_s": runner.startup_s, "worker_chunks": runner.worker_chunks,
+        "worker_startup_s": runner.startup_s, "workers_reused": runner.pool is not None and not runner.new_pool,
+        "worker_cpu_s": runner.worker_cpu_s, "worker_chunks": runner.worker_chunks,
         "abandoned_chunks": runner.abandoned,
         "coverage": coverage_fraction(obj.mesh, palm_centres(hand, grasps), params.coverage_radius_m,
                                       params.coverage_samples, seed),

@@ -521,9 +521,11 @@ def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypa
     hand = load_hand("barrett")
     params = dataclasses.replace(SampleParams(), n_approach_points=8, chunk_points=4, min_grasps=40, n_steps=15)
     alone = sample_grasps(prepared, hand, tmp_path / "one", params, seed=5, workers=1)
-    shared = sample_grasps(prepared, hand, tmp_path / "shared", params, seed=5, workers=2)
+    sample_module.release_workers()  # the first 2-worker call below starts its worker
     monkeypatch.setattr(sample_module, "_LEAD_TAKES_CHUNKS", False)
     in_worker = sample_grasps(prepared, hand, tmp_path / "worker", params, seed=5, workers=2)
+    monkeypatch.setattr(sample_module, "_LEAD_TAKES_CHUNKS", True)
+    shared = sample_grasps(prepared, hand, tmp_path / "shared", params, seed=5, workers=2)
     assert len(alone) >= 40
     once = json.loads((tmp_path / "one" / "sample.json").read_text())
     for other, folder in ((shared, "shared"), (in_worker, "worker")):
@@ -538,7 +540,30 @@ def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypa
             assert summary[key] == once[key], (folder, key)
     summary = json.loads((tmp_path / "worker" / "sample.json").read_text())
     assert summary["worker_chunks"] == summary["chunks"] > 1  # the worker ran them all
-    assert summary["worker_startup_s"] > 0.0 and once["worker_chunks"] == 0
+    assert summary["worker_cpu_s"] > 0.0 and once["worker_chunks"] == 0 and once["worker_cpu_s"] == 0.0
+    assert summary["worker_startup_s"] > 0.0 and not summary["workers_reused"]
+    again = json.loads((tmp_path / "shared" / "sample.json").read_text())
+    assert again["workers_reused"] and again["worker_startup_s"] == 0.0
+
+
+def test_later_calls_reuse_the_workers_with_their_own_object_and_hand(prepared, tmp_path, monkeypatch):
+    """A second stage call finds the worker process of the first running and sends it its own
+    object and hand: the same worker process, and each D bitwise its one-process D."""
+    import pipeline.sample as sample_module
+
+    monkeypatch.setattr(sample_module, "_LEAD_TAKES_CHUNKS", False)
+    params = dataclasses.replace(SampleParams(), n_approach_points=4, chunk_points=2, min_grasps=10, n_steps=10)
+    pids = []
+    for name in ("barrett", "allegro"):
+        hand = load_hand(name)
+        in_worker = sample_grasps(prepared, hand, tmp_path / f"{name}_2", params, seed=3, workers=2)
+        pids.append(set(sample_module._POOL.started()))
+        alone = sample_grasps(prepared, hand, tmp_path / f"{name}_1", params, seed=3, workers=1)
+        assert in_worker.hand == name and np.array_equal(in_worker.joints, alone.joints)
+        assert np.array_equal(in_worker.palm_pos, alone.palm_pos)
+    assert pids[0] == pids[1] and len(pids[0]) == 1
+    sample_module.release_workers()
+    assert sample_module._POOL is None
 
 
 def test_a_chunk_that_D_stops_needing_is_abandoned(prepared):

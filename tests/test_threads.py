@@ -18,7 +18,6 @@ from pipeline.hands import load_hand
 from pipeline.objects import PreparedObject, prepare_object
 from pipeline.params import PrepareParams
 from pipeline.params.optimize import OptimizeParams
-from pipeline.params.sample import SampleParams
 from pipeline.sdf import portable_sdf
 from pipeline.tasks import ContactPoints, HandGeometry
 from pipeline.threads import blas_threads, one_blas_thread
@@ -56,11 +55,9 @@ def test_optimize_workers_run_one_blas_thread(bottle):
         assert threads_in_a_worker(optimize_module._init_worker, path) == 1
 
 
-def test_sample_workers_run_one_blas_thread(bottle):
-    payload = (sample_module._portable_object(bottle), load_hand("barrett"), SampleParams())
-    with payload_file(payload) as path:
-        bound = multiprocessing.get_context("spawn").Value("q", 0, lock=False)
-        assert threads_in_a_worker(sample_module._init_worker, path, bound) == 1
+def test_sample_workers_run_one_blas_thread():
+    shared = multiprocessing.get_context("spawn").Array("q", 2, lock=False)
+    assert threads_in_a_worker(sample_module._init_worker, shared) == 1
 
 
 def test_worker_payload_file_loads_back_and_is_removed_even_after_an_error():
