@@ -88,7 +88,7 @@ def grid_channels(grid, coords, beyond_is_cval, cval):
     for i in range(n):
         cx, cy, cz = coords[i, 0], coords[i, 1], coords[i, 2]
         if not (cx >= 0.0 and cy >= 0.0 and cz >= 0.0 and cx <= nx - 1 and cy <= ny - 1 and cz <= nz - 1):
-            if beyond_is_cval and cx == cx and cy == cy and cz == cz:
+            if beyond_is_cval and not (math.isnan(cx) or math.isnan(cy) or math.isnan(cz)):
                 for channel in range(channels):
                     out[i, channel] = cval
             else:
