@@ -2077,7 +2077,7 @@ class _ChunkRunner:
     """
 
     def __init__(self, obj: Any, hand: Any, params: SampleParams, workers: int, plan: _ChunkPlan, seed: int):
-        self.payload = (_portable_object(obj), hand, params)
+        self.inputs = (obj, hand, params)
         self.workers, self.plan, self.seed = max(1, int(workers)), plan, seed
         self.sampler: GraspSampler | None = None  # this process's own (see run)
         self.pool: _WorkerPool | None = None
@@ -2098,7 +2098,8 @@ class _ChunkRunner:
             self.pool, self.new_pool = _worker_pool(self.workers - 1)
             self.pool.shared[1] = self.bound
             self.pool.shared[0] = self.call
-            self.payload_path = self._payload.enter_context(payload_file(self.payload))
+            obj, hand, params = self.inputs
+            self.payload_path = self._payload.enter_context(payload_file((_portable_object(obj), hand, params)))
         return self
 
     def __exit__(self, *exc) -> None:
