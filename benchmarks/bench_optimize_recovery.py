@@ -20,6 +20,10 @@ above ten times L at the demonstration) or another optimum (L as low as the
 demonstration's, elsewhere). A last table repeats the issue-size starts of the 5 mm band,
 drive-out variant on other demonstrations: the 50 grasps of D whose demo maps attract the most links
 (``pipeline.recovery.contact_rich_demos``), to see whether more contact pins the pose down.
+Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
+drawn around the start, the result of least L kept), and a probe for poses the map cannot
+tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
+while the map stays satisfied), a bound on what any optimizer of this map can reach.
 Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
 """
 
@@ -85,12 +89,26 @@ DENSITY_ROWS = {
 points, basin hops, their kick). The demo map is sampled with that many surface points,
 and the optimizer's subsampling caps (500 attractive, 2000 repulsive at the default 2048)
 are scaled with it. A denser map marks the demonstration's contact patches more finely."""
-RESTARTS = 16
-RESTART_ROWS = {f"map of 8192 points, drive-out, {RESTARTS} restarts": 8192}
-"""Restarts (issue-size starts, 5 mm band, drive-out): name -> contact map points. Besides
-the trial's start, ``RESTARTS`` starts drawn around it with the issue's perturbation (the
-demonstration lies within that of the start) are optimized, and the result of lowest L
-within the bound is kept (``run_trial(..., restarts=...)``)."""
+RESTART_ROWS = {
+    "map of 8192 points, drive-out, 16 palm restarts": (8192, 16, 0.02),
+    "map of 8192 points, drive-out, reach 5 cm, 16 palm restarts": (8192, 16, 0.05),
+    "map of 8192 points, drive-out, reach 5 cm, 48 palm restarts": (8192, 48, 0.05),
+}
+"""Restarts (issue-size starts, 5 mm band, drive-out): name -> (contact map points,
+``OptimizeParams.restarts``, ``attract_distance_m``). Besides the trial's start, that many
+palm poses drawn around it with the issue's palm perturbation (2 cm, 20 deg: the
+demonstration's palm lies within that of the start; the joints stay the start's) are
+optimized, and the result of lowest L within the bound is kept (the optimizer's own
+multi-start). The reach is the distance within which an attractive point pulls its
+nearest part (the paper's 2 cm; 5 cm is the authors' Allegro value, which the Allegro
+card sets in any case)."""
+EQUIVALENCE_POINTS = (8192, 32768)
+EQUIVALENCE_OFFSETS_M = (0.002, 0.004, 0.006, 0.008, 0.010)
+EQUIVALENCE_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])
+"""The equivalent-pose probe (``pipeline.recovery.equivalent_pose``): per demonstration
+and map density, the palm is walked off the demonstration along the six world axes in
+2 mm steps up to 1 cm while the map stays satisfied (strict objective,
+``pipeline.recovery.strict_demo_params``)."""
 PERTURBATIONS = {
     "issue: 2 cm, 20 deg, 0.1 rad": (ISSUE, 0),
     f"issue, then {HOPS} basin hops": (ISSUE, HOPS),
@@ -120,21 +138,70 @@ def _band_name(width_m: float) -> str:
 
 def _variant(name: str) -> tuple[dict, object]:
     """(OptimizeParams overrides, demo map ContactParams) of a variant, band width or map density."""
-    from pipeline.params import ContactParams, OptimizeParams
+    from pipeline.params import ContactParams
 
     if name in VARIANTS:
         return VARIANTS[name], ContactParams()
     if name in DENSITY_ROWS or name in RESTART_ROWS:
-        points = DENSITY_ROWS[name][0] if name in DENSITY_ROWS else RESTART_ROWS[name]
-        # The optimizer's subsampling caps grow with the map, so that it sees the denser map.
-        scale = points / ContactParams().n_points
-        defaults = OptimizeParams()
-        caps = {"max_attractive_points": round(defaults.max_attractive_points * scale),
-                "max_repulsive_points": round(defaults.max_repulsive_points * scale)}
-        return BAND | caps, dataclasses.replace(ContactParams(), n_points=points)
+        points = DENSITY_ROWS[name][0] if name in DENSITY_ROWS else RESTART_ROWS[name][0]
+        search = {}
+        if name in RESTART_ROWS:
+            _, restarts, reach = RESTART_ROWS[name]
+            search = {"restarts": restarts, "attract_distance_m": reach}
+        return BAND | _caps(points) | search, dataclasses.replace(ContactParams(), n_points=points)
     width = next(w for w in BAND_SWEEP_M if _band_name(w) == name)
     return ({"attract_tolerance_m": width, "repulse_distance_m": width},
             dataclasses.replace(ContactParams(), demo_distance_m=width))
+
+
+def _caps(points: int) -> dict:
+    """The optimizer's subsampling caps grown with a map of ``points`` points (500
+    attractive and 2000 repulsive at the default 2048), so that it uses the denser map."""
+    from pipeline.params import ContactParams, OptimizeParams
+
+    scale = points / ContactParams().n_points
+    defaults = OptimizeParams()
+    return {"max_attractive_points": round(defaults.max_attractive_points * scale),
+            "max_repulsive_points": round(defaults.max_repulsive_points * scale)}
+
+
+def equivalence(task: tuple) -> tuple[float, list[tuple[float, float, int, int]]]:
+    """Equivalent-pose probe: (hand name, prepare dir, demo qpos, map points) -> (L_grasp
+    at the demonstration, per direction of ``EQUIVALENCE_DIRECTIONS`` where the walk found
+    a pose (palm mm, angle deg, labels differing, attractive points))."""
+    from pipeline.hands import load_hand
+    from pipeline.objects import PreparedObject
+    from pipeline.optimize import GraspOptimizer
+    from pipeline.params import ContactParams, OptimizeParams
+    from pipeline.recovery import demo_contact_map, equivalent_pose, strict_demo_params
+    from pipeline.tasks import ContactPoints, HandGeometry
+
+    hand_name, prepare_dir, demo, points = task
+    contact_params = dataclasses.replace(ContactParams(), n_points=points)
+    key = (hand_name, "equivalence", points)
+    if key not in _CACHE:
+        hand = load_hand(hand_name)
+        params = strict_demo_params(contact_params, dataclasses.replace(OptimizeParams(), **_caps(points)))
+        _CACHE[key] = (hand, PreparedObject.load(Path(prepare_dir)), params, HandGeometry.from_hand(hand, params))
+    hand, obj, params, geometry = _CACHE[key]
+    contact = ContactPoints.select(demo_contact_map(obj, hand, demo, contact_params), params, 0)
+    optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
+    # The demonstration may sink a few hundredths of a millimetre into the object, which
+    # the map's terms count (surface points inside a part): a pose that satisfies the map
+    # as well as it does is one they cannot rank below it.
+    demo_l_grasp = optimizer.evaluate(demo)[1]
+    found = []
+    for direction in EQUIVALENCE_DIRECTIONS:
+        pose = equivalent_pose(optimizer, obj, hand, demo, direction, EQUIVALENCE_OFFSETS_M, contact_params,
+                               l_grasp_bound=max(EQUIVALENCE_BOUND, demo_l_grasp))
+        if pose is not None:
+            found.append((pose.palm_mm, pose.angle_deg, pose.labels_differing, pose.attractive))
+    return demo_l_grasp, found
+
+
+EQUIVALENCE_BOUND = 1e-9
+"""L_grasp below which the probe counts the map as satisfied (with lambda_a / N_a ~ 0.2-2,
+every point within ~0.05 mm of its band)."""
 
 
 def trial(task: tuple) -> TrialResult | None:
@@ -171,7 +238,7 @@ def trial(task: tuple) -> TrialResult | None:
                if variant in {name for name, _ in TOUCHED_ROWS} else None)
     kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else HOP_KICK
     return run_trial(optimizer, hand, demo, start, hops=hops, kick=kick, rng=np.random.default_rng(1),
-                     touched=touched, restarts=RESTARTS if variant in RESTART_ROWS else 0)
+                     touched=touched)
 
 
 def _band_sweep_verdict(band_rows: list[list]) -> str:
@@ -213,7 +280,7 @@ def main() -> None:
         tmp = Path(tmp)
         prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
         obj = PreparedObject.load(tmp / "prepare")
-        tasks, kinds, links = [], [], {}
+        tasks, kinds, links, probes = [], [], {}, []
         for hand_name in HANDS:
             hand = load_hand(hand_name)
             sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_approach_points=16)
@@ -244,9 +311,12 @@ def main() -> None:
                         for name in RESTART_ROWS:
                             tasks.append((hand_name, str(tmp / "prepare"), demo, start, name, 0))
                             kinds.append((hand_name, "restarts", name))
+            for points in EQUIVALENCE_POINTS:
+                probes.extend((hand_name, str(tmp / "prepare"), demo, points) for demo in demos)
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
+            probed = list(pool.map(equivalence, probes, chunksize=2))
 
     def row(hand_name: str, variant: str, kind: str, label: str) -> list:
         mapped = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant)]
@@ -278,6 +348,21 @@ def main() -> None:
         restart_rows.append(row(hand_name, name, "restarts", ISSUE_KIND)
                             + [f"{100 * np.mean([res.any_start_met(CRITERION) for res in r]):.0f} %",
                                float(np.median(seconds))])
+    equivalence_rows = []
+    for hand_name, points in itertools.product(HANDS, EQUIVALENCE_POINTS):
+        found = [f for f, task in zip(probed, probes) if task[0] == hand_name and task[3] == points]
+        off = [max((p for p in poses if p[0] >= CRITERION.palm_mm or p[1] >= CRITERION.angle_deg),
+                   key=lambda p: max(p[0] / CRITERION.palm_mm, p[1] / CRITERION.angle_deg), default=None)
+               for _, poses in found]
+        witnesses = [w for w in off if w is not None]
+        equivalence_rows.append([
+            hand_name, points, len(found), sum(l_grasp > EQUIVALENCE_BOUND for l_grasp, _ in found),
+            f"{100 * len(witnesses) / len(found):.0f} %",
+            float(np.median([w[0] for w in witnesses])) if witnesses else "-",
+            float(np.median([w[1] for w in witnesses])) if witnesses else "-",
+            (f"{np.median([w[2] for w in witnesses]):.0f} ({min(w[2] for w in witnesses)}-{max(w[2] for w in witnesses)})"
+             if witnesses else "-"),
+            f"{np.median([w[3] for w in witnesses]):.0f}" if witnesses else "-"])
     touched_rows = []
     for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
         r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant) and res]
@@ -342,14 +427,40 @@ included). {_density_verdict(density_rows)}
 ## Restarts around the start
 
 The same issue-size starts and demonstrations, the 8192-point map of the density rows, 5 mm
-band, drive-out on. Besides the trial's start, {RESTARTS} starts drawn around it with the
-issue's own perturbation (2 cm, 20 deg, 0.1 rad: the demonstration lies within that of the
-start) are optimized, and the result of lowest L within the 2 mm bound is kept. *Any start
-within*: the trials where the result of at least one of the {RESTARTS + 1} starts meets the
-criterion, whichever L picks: what a perfect choice among these local optima would reach.
-Compare the "map of 8192 points, drive-out" rows above.
+band, drive-out on, with the optimizer's own multi-start (`OptimizeParams.restarts`):
+besides the trial's start, that many palm poses drawn around it with the issue's palm
+perturbation (2 cm, 20 deg: the demonstration's palm lies within that of the start; the
+joints stay the start's) are optimized, and the result of lowest L within the 2 mm bound is
+kept. *Reach 5 cm*: attractive points pull their nearest part from 5 cm instead of the
+paper's 2 cm (`attract_distance_m`; the Allegro card sets 5 cm in any case). *Any start
+within*: the trials where the result of at least one of the starts meets the criterion,
+whichever L picks: what a perfect choice among these local optima would reach. Iterations
+count the QP solves of all starts. Compare the "map of 8192 points, drive-out" rows above.
 
 {markdown_table(header + ["any start within", "median CPU s per trial"], restart_rows)}
+
+## Poses the map cannot tell from the demonstration
+
+Per demonstration (the {TRIALS} above) and map density, `pipeline.recovery.equivalent_pose`
+holds the palm at the demonstration's palm position moved 2, 4, ... 10 mm along each of
+the six world axes in turn (`tasks.PalmPositionTask`), optimizing the rest of the pose
+from the last pose found, while the map stays satisfied: L_grasp (the map's own terms) at
+most {EQUIVALENCE_BOUND:g} with the demo map's contact definition
+(`pipeline.recovery.strict_demo_params`: every attractive point within 5 mm of its nearest
+part, every repulsive point farther than 5 mm, no normal gate), and at most 2 mm of
+penetration; where L_grasp at the demonstration itself is larger (the column *L_grasp at
+the demonstration > {EQUIVALENCE_BOUND:g}*: it sinks a few hundredths of a millimetre into
+the object, and surface points inside a part count), at most that. *Off the criterion*: the demonstrations
+with such a pose {CRITERION.palm_mm:g} mm or {CRITERION.angle_deg:g} deg or more away from
+them. The optimizer stops at such a pose at once, and any method that sees only the map
+has to tell two poses apart whose own demo maps differ in the labels counted (their
+farthest pose per demonstration; median (range)). A lower bound: six straight walks, not
+a search of the whole set.
+
+{markdown_table(["hand", "map points", "demonstrations", f"L_grasp at the demonstration > {EQUIVALENCE_BOUND:g}",
+                 "off the criterion",
+                 "median palm shift mm", "median angle deg", "labels differing", "median attractive points"],
+                equivalence_rows)}
 
 ## Joints the map touches
 

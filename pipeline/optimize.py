@@ -26,6 +26,9 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   deeper than before is refused, so the loop used to refuse six steps in a row or take one
   tiny step and stop on the relative tolerance, in penetration. ``iterations`` counts the
   QP solves of both phases.
+- With ``restarts`` > 0 the grasp is also optimized from that many palm poses drawn
+  around its start (seeded by the start itself), and the result of least L within the
+  penetration bound is returned; ``iterations`` counts the QP solves of all starts.
 
 Couplings (Barrett) are hard equality rows of the QP rather than a reduced DOF space:
 the tasks keep one Jacobian layout (MuJoCo's nv columns) for every hand, the coupled
@@ -139,7 +142,7 @@ class GraspOptimizer:
         if params.drive_out_penetrating_start:
             # max_penetration_m = inf switches the no-deeper rule off, the flag the rows.
             free = dataclasses.replace(params, penetration_limit=False, max_penetration_m=np.inf,
-                                       drive_out_penetrating_start=False)
+                                       drive_out_penetrating_start=False, restarts=0)
             self._drive_out = GraspOptimizer(hand, contact, object_sdf, free)
             self._drive_out.tasks.append(
                 SurfaceInsideTask(hand, self._drive_out.kinematics, contact, free))
@@ -229,13 +232,43 @@ class GraspOptimizer:
         return qpos
 
     def optimize(self, qpos: np.ndarray) -> GraspResult:
+        """The optimized grasp from ``qpos`` (nq,): :meth:`best_of` :meth:`optimize_starts`
+        (with ``restarts`` = 0 the one descent from ``qpos``)."""
+        return self.best_of(self.optimize_starts(qpos))
+
+    def optimize_starts(self, qpos: np.ndarray) -> list[GraspResult]:
+        """The result from ``qpos`` (nq,) and, after it, those from the ``restarts`` palm
+        poses drawn around it (:func:`perturb_palm`, seeded by ``qpos`` itself)."""
+        results = [self._descend(qpos)]
+        params = self.params
+        if params.restarts:
+            entropy = np.frombuffer(np.ascontiguousarray(qpos, dtype=float).tobytes(), dtype=np.uint32)
+            rng = np.random.default_rng(entropy)
+            results += [self._descend(perturb_palm(qpos, rng, params.restart_translation_m,
+                                                   params.restart_rotation_deg))
+                        for _ in range(params.restarts)]
+        return results
+
+    def best_of(self, results: list[GraspResult]) -> GraspResult:
+        """The result of least L among those within ``max_penetration_m`` (among all if
+        none is), with ``iterations`` the QP solves of all of them and the first one's
+        initial L_grasp (the given start's)."""
+        bound_mm = 1e3 * self.params.max_penetration_m
+        within = [r for r in results if r.penetration_mm <= bound_mm] or results
+        best = min(within, key=lambda r: r.residual)
+        if len(results) == 1:
+            return best
+        return dataclasses.replace(best, iterations=sum(r.iterations for r in results),
+                                   l_grasp_initial=results[0].l_grasp_initial)
+
+    def _descend(self, qpos: np.ndarray) -> GraspResult:
         """Levenberg-Marquardt from ``qpos`` (nq,), after the drive-out phase if ``qpos``
         penetrates deeper than the bound; see the module docstring."""
         if self._drive_out is not None:
             self.configuration.update(self.clip_to_limits(qpos))
             self._set_exact_sdf(True)
             if self.penetration_mm() > 1e3 * self.params.max_penetration_m:
-                out = self._drive_out.optimize(qpos)
+                out = self._drive_out._descend(qpos)
                 result = self._levenberg_marquardt(out.qpos)
                 return dataclasses.replace(result, iterations=out.iterations + result.iterations,
                                            l_grasp_initial=out.l_grasp_initial)
@@ -361,6 +394,24 @@ def palm_pose_facing(hand: Any, target: np.ndarray, approach: np.ndarray, joints
     mujoco.mj_kinematics(model, data)
     site = data.site_xpos[hand.palm_site_id] - data.xpos[hand.palm_body_id]
     return hand.qpos(np.asarray(target, dtype=float) - site, palm_quat, np.asarray(joints, dtype=float))
+
+
+def perturb_palm(qpos: np.ndarray, rng: np.random.Generator, translation_m: float,
+                 rotation_deg: float, palm_adr: int = 0) -> np.ndarray:
+    """A copy of ``qpos`` (nq,) with its palm (the free joint at ``palm_adr``: position,
+    then quaternion) shifted by a length uniform in [0, ``translation_m``] along a
+    uniformly random direction and turned by an angle uniform in [0, ``rotation_deg``]
+    about a uniformly random axis (world frame, about the palm's origin); joints as given."""
+    q = np.array(qpos, dtype=float)
+    adr = palm_adr
+    shift = rng.normal(size=3)
+    q[adr:adr + 3] += rng.uniform(0.0, translation_m) * shift / np.linalg.norm(shift)
+    axis = rng.normal(size=3)
+    turn, turned = np.zeros(4), np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn, axis / np.linalg.norm(axis), np.radians(rng.uniform(0.0, rotation_deg)))
+    mujoco.mju_mulQuat(turned, turn, q[adr + 3:adr + 7])
+    q[adr + 3:adr + 7] = turned
+    return q
 
 
 def _perpendicular(v: np.ndarray) -> np.ndarray:

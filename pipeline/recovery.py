@@ -31,7 +31,9 @@ import numpy as np
 from pipeline.contact import build_contact_map, sample_surface
 from pipeline.geometry import nearest_part, update_kinematics
 from pipeline.grasps import pose_distance, write_grasp_json
-from pipeline.params import ContactParams
+from pipeline.optimize import perturb_palm
+from pipeline.params import ContactParams, OptimizeParams
+from pipeline.tasks import PalmPositionTask
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +89,7 @@ class TrialResult:
         touched_joint_rms_rad: joint RMS error over those joints, radians; NaN where not
             asked for or none.
         start_errors: (palm mm, angle deg, joint RMS rad) of the result of every start
-            that ``run_trial``'s restarts optimized (the given start first); empty without
+            the optimizer's restarts optimized (the given start first); empty without
             restarts. The result above is the one of lowest L among them.
     """
 
@@ -106,7 +108,7 @@ class TrialResult:
     start_errors: tuple[tuple[float, float, float], ...] = ()
 
     def any_start_met(self, criterion: RecoveryCriterion) -> bool:
-        """True if the result of one of the restarts' starts meets ``criterion``, whichever
+        """True if the result of one of the optimizer's starts meets ``criterion``, whichever
         L chose (what a perfect choice among them would reach)."""
         return any(criterion.met(*errors) for errors in self.start_errors)
 
@@ -140,16 +142,7 @@ def pose_error(hand: Any, found: np.ndarray, truth: np.ndarray) -> tuple[float, 
 def perturb(hand: Any, qpos: np.ndarray, rng: np.random.Generator,
             perturbation: Perturbation = Perturbation()) -> np.ndarray:
     """A start (nq,) near the demonstration ``qpos`` (nq,), drawn from ``perturbation``."""
-    q = np.array(qpos, dtype=float)
-    adr = hand.palm_qpos_adr
-    shift = rng.normal(size=3)
-    q[adr:adr + 3] += rng.uniform(0.0, perturbation.translation_m) * shift / np.linalg.norm(shift)
-    axis = rng.normal(size=3)
-    turn, turned = np.zeros(4), np.zeros(4)
-    mujoco.mju_axisAngle2Quat(turn, axis / np.linalg.norm(axis),
-                              np.radians(rng.uniform(0.0, perturbation.rotation_deg)))
-    mujoco.mju_mulQuat(turned, turn, q[adr + 3:adr + 7])
-    q[adr + 3:adr + 7] = turned
+    q = perturb_palm(qpos, rng, perturbation.translation_m, perturbation.rotation_deg, hand.palm_qpos_adr)
     dofs = hand.dofs_from_joints(q[hand.joint_qpos_adr])
     dofs = dofs + rng.normal(0.0, perturbation.joint_std_rad, len(hand.dof_names))
     q[hand.joint_qpos_adr] = hand.joints_from_dofs(np.clip(dofs, hand.dof_lower, hand.dof_upper))
@@ -232,16 +225,103 @@ def contact_rich_demos(obj: Any, hand: Any, qpos: np.ndarray, count: int) -> tup
     return np.asarray(qpos)[order], links[order]
 
 
+@dataclasses.dataclass(frozen=True)
+class EquivalentPose:
+    """A pose away from a demonstration that its own contact map cannot tell from it.
+
+    Attributes:
+        qpos: (nq,) the pose.
+        palm_mm, angle_deg, joint_rms_rad: its error to the demonstration.
+        l_grasp: L_grasp there (the contact terms of the demonstration's map).
+        penetration_mm: its penetration, millimetres.
+        labels_differing: how many labels of the demonstration's map the pose's own demo
+            map (same points) has the other way.
+        attractive: attractive points of the demonstration's map.
+    """
+
+    qpos: np.ndarray
+    palm_mm: float
+    angle_deg: float
+    joint_rms_rad: float
+    l_grasp: float
+    penetration_mm: float
+    labels_differing: int
+    attractive: int
+
+
+def strict_demo_params(contact_params: ContactParams | None = None,
+                       base: OptimizeParams | None = None) -> OptimizeParams:
+    """``base`` with the demo map's own contact definition and no early stop, for
+    :func:`equivalent_pose`: L vanishes exactly where every attractive point is within
+    ``demo_distance_m`` of its nearest part and every repulsive point farther than that
+    from its nearest part (no normal gate, no line radius), and the loop runs on
+    (absolute tolerance 0, relative 1e-4, up to 100 QP solves) until L is zero or stops
+    falling. Defaults: ``ContactParams()`` and ``OptimizeParams()``."""
+    band = (contact_params or ContactParams()).demo_distance_m
+    return dataclasses.replace(base or OptimizeParams(), attract_tolerance_m=band, repulse_distance_m=band, tau_n=-1.0,
+                               repulse_line_radius_m=1.0, absolute_tolerance=0.0, relative_tolerance=1e-4,
+                               max_iterations=100, restarts=0)
+
+
+def equivalent_pose(optimizer: Any, obj: Any, hand: Any, demo: np.ndarray, direction: np.ndarray,
+                    offsets_m: tuple[float, ...], contact_params: ContactParams | None = None,
+                    l_grasp_bound: float = 1e-9, pin_weight: float = 1e4,
+                    seed: int = 0) -> EquivalentPose | None:
+    """The farthest pose along ``direction`` at which the demonstration's map is still
+    satisfied: the palm is held (``tasks.PalmPositionTask``) at the demonstration's palm
+    position plus each of ``offsets_m`` (increasing, metres) times ``direction`` (3,) in
+    turn, each time optimizing L (all terms) from the last pose found, and the walk stops
+    at the first offset where L_grasp, the map's own terms, ends above ``l_grasp_bound``
+    or the pose penetrates deeper than the optimizer's bound.
+
+    ``optimizer`` is a ``GraspOptimizer`` on the demonstration's own map (``demo_contact_map``
+    with ``contact_params``, default ``ContactParams()``, and ``seed``), usually with
+    :func:`strict_demo_params`, under which L_grasp vanishes at the demonstration unless
+    it sinks into the object. With ``l_grasp_bound`` at least L_grasp there, the map's
+    terms cannot rank the demonstration above the pose found; the pose's own demo map
+    counts the labels that tell the two apart. Returns None where no offset satisfies
+    the map.
+    """
+    model = hand.model
+    palm_body = int(model.jnt_bodyid[model.jnt_type.tolist().index(mujoco.mjtJoint.mjJNT_FREE)])
+    data = mujoco.MjData(model)
+    data.qpos[:] = demo
+    mujoco.mj_kinematics(model, data)
+    origin = data.xpos[palm_body].copy()
+    unit = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+    bound_mm = 1e3 * optimizer.params.max_penetration_m
+    found, q = None, np.array(demo, dtype=float)
+    for offset in offsets_m:
+        hold = PalmPositionTask(optimizer.kinematics, palm_body, origin + offset * unit, pin_weight)
+        optimizer.tasks.append(hold)
+        try:
+            result = optimizer.optimize(q)
+        finally:
+            optimizer.tasks.remove(hold)
+        _, l_grasp = optimizer.evaluate(result.qpos)
+        if l_grasp > l_grasp_bound or result.penetration_mm > bound_mm:
+            break
+        found, q = (result, l_grasp), result.qpos
+    if found is None:
+        return None
+    result, l_grasp = found
+    contact_params = contact_params or ContactParams()
+    demo_map = demo_contact_map(obj, hand, demo, contact_params, seed)
+    own_map = demo_contact_map(obj, hand, result.qpos, contact_params, seed)
+    return EquivalentPose(result.qpos, *pose_error(hand, result.qpos, demo), l_grasp=float(l_grasp),
+                          penetration_mm=float(result.penetration_mm),
+                          labels_differing=int(np.count_nonzero(own_map.labels != demo_map.labels)),
+                          attractive=int(demo_map.attractive.sum()))
+
+
 def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, hops: int = 0,
               kick: Perturbation = HOP_KICK,
-              rng: np.random.Generator | None = None, touched: np.ndarray | None = None,
-              restarts: int = 0, spread: Perturbation = Perturbation()) -> TrialResult:
+              rng: np.random.Generator | None = None, touched: np.ndarray | None = None) -> TrialResult:
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
     demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
 
-    With ``restarts`` > 0 it also optimizes from that many starts drawn around ``start``
-    with ``spread`` (the issue's perturbation by default: the demonstration lies within it
-    of the start) and keeps the result of lowest L within the 2 mm penetration bound;
+    With the optimizer's ``OptimizeParams.restarts`` > 0 its result is the one of least L
+    among its starts' (the given one and the palm poses drawn around it);
     ``TrialResult.start_errors`` holds every start's result.
 
     With ``hops`` > 0 the search goes on by basin hopping: the best grasp so far is kicked
@@ -257,14 +337,10 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     optimizer.evaluate(optimizer.clip_to_limits(start))
     start_depth_mm = optimizer.penetration_mm()
     started = time.process_time()
-    result = optimizer.optimize(start)
+    results = optimizer.optimize_starts(start)
+    result = optimizer.best_of(results)
+    start_errors = [pose_error(hand, r.qpos, demo) for r in results] if len(results) > 1 else []
     rng = rng if rng is not None else np.random.default_rng(0)
-    start_errors = []
-    if restarts:
-        results = [result] + [optimizer.optimize(perturb(hand, start, rng, spread)) for _ in range(restarts)]
-        start_errors = [pose_error(hand, r.qpos, demo) for r in results]
-        within = [r for r in results if r.penetration_mm <= 1e3 * optimizer.params.max_penetration_m] or results
-        result = min(within, key=lambda r: r.residual)
     for _ in range(hops):
         hop = optimizer.optimize(perturb(hand, result.qpos, rng, kick))
         if hop.residual < result.residual and hop.penetration_mm <= 1e3 * optimizer.params.max_penetration_m:

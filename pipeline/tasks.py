@@ -10,7 +10,9 @@ MuJoCo's tangent space, nv columns), so that ``L = sum over tasks of |e|^2`` and
 - :class:`PenetrationTask`: ``sqrt(lambda_i) * SDF_object(s)`` for hand surface samples
   ``s`` inside the object;
 - :class:`SelfCollisionTask`: ``sqrt(lambda_self) * SDF_part(s)`` for samples of one
-  finger inside a part of another finger.
+  finger inside a part of another finger;
+- :class:`PalmPositionTask` (not a term of L): holds the palm at a target, for probing
+  which poses a map cannot tell apart (``pipeline.recovery.equivalent_pose``).
 
 The number of active residuals changes with the configuration, so the tasks hand mink
 their weighted residual directly (``compute_qp_residual``) instead of a fixed cost vector.
@@ -1259,6 +1261,34 @@ class SelfCollisionTask(_ResidualTask):
         both = self.kinematics.projected_rows(data, np.concatenate([own, other]), np.concatenate([points, points]),
                                               np.concatenate([state["grad"], state["grad"]]))
         return self.sqrt_w * (both[:count] - both[count:])
+
+
+class PalmPositionTask(_ResidualTask):
+    """``sqrt(weight) * (x_palm - target)``: holds the palm body's origin at a target
+    (world frame, metres); not a term of L. ``pipeline.recovery.equivalent_pose`` adds it
+    to the optimizer's tasks to move the palm off a demonstration while the other tasks
+    keep the map satisfied. Jacobian: the body's translational Jacobian (3, nv).
+
+    Args:
+        kinematics: the problem's shared kinematics cache.
+        body: MuJoCo id of the palm body.
+        target: (3,) the position to hold, metres.
+        weight: the residual's weight (1 / m^2).
+    """
+
+    def __init__(self, kinematics: Kinematics, body: int, target: np.ndarray, weight: float):
+        super().__init__(kinematics)
+        self.body = int(body)
+        self.target = np.asarray(target, dtype=float).copy()
+        self.sqrt_w = np.sqrt(weight)
+
+    def _evaluate(self, configuration):
+        return {"error": self.sqrt_w * (configuration.data.xpos[self.body] - self.target)}
+
+    def _jacobian(self, configuration, state):
+        jacp = np.zeros((3, configuration.model.nv))
+        mujoco.mj_jacBody(configuration.model, configuration.data, jacp, None, self.body)
+        return self.sqrt_w * jacp
 
 
 class StepLimit(mink.Limit):

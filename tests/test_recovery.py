@@ -21,11 +21,13 @@ from pipeline.recovery import (
     RecoveryCriterion,
     contact_rich_demos,
     demo_contact_map,
+    equivalent_pose,
     joints_moving,
     links_touching,
     perturb,
     pose_error,
     run_trial,
+    strict_demo_params,
     thumb_touching_demos,
     touched_links,
 )
@@ -229,13 +231,13 @@ def test_restarts_keep_the_lowest_residual_of_their_starts(mug, barrett_demos):
     (never above the plain trial's L when that one is within the bound)."""
     hand, demos = barrett_demos
     geometry = HandGeometry.from_hand(hand, BAND)
+    restarting = dataclasses.replace(BAND, restarts=4)
     rng = np.random.default_rng(3)
     for demo in demos[:3]:
         contact = ContactPoints.select(demo_contact_map(mug, hand, demo), BAND, 0)
-        optimizer = GraspOptimizer(geometry, contact, mug.sdf, BAND)
         start = perturb(hand, demo, rng, Perturbation())
-        plain = run_trial(optimizer, hand, demo, start)
-        multi = run_trial(optimizer, hand, demo, start, restarts=4, rng=np.random.default_rng(5))
+        plain = run_trial(GraspOptimizer(geometry, contact, mug.sdf, BAND), hand, demo, start)
+        multi = run_trial(GraspOptimizer(geometry, contact, mug.sdf, restarting), hand, demo, start)
         plain_errors = (plain.palm_mm, plain.angle_deg, plain.joint_rms_rad)
         assert plain.start_errors == () and len(multi.start_errors) == 5
         assert multi.start_errors[0] == plain_errors
@@ -244,3 +246,64 @@ def test_restarts_keep_the_lowest_residual_of_their_starts(mug, barrett_demos):
         if plain.penetration_mm <= 2.0:
             assert multi.penetration_mm <= 2.0 and multi.residual <= plain.residual
         assert multi.any_start_met(RecoveryCriterion()) >= RecoveryCriterion().met(*plain_errors)
+
+
+def test_restart_starts_move_the_palm_alone_and_depend_on_the_start_only(mug, barrett_demos):
+    """The restarts' starts keep the given joints, keep to restart_translation_m and
+    restart_rotation_deg, and are drawn from the start itself: two optimizers (one used
+    before on another start) give bitwise the same result, a different start different
+    draws."""
+    hand, demos = barrett_demos
+    geometry = HandGeometry.from_hand(hand, BAND)
+    params = dataclasses.replace(BAND, restarts=3, restart_translation_m=0.01, restart_rotation_deg=10.0)
+    contact = ContactPoints.select(demo_contact_map(mug, hand, demos[0]), BAND, 0)
+    start = perturb(hand, demos[0], np.random.default_rng(7), Perturbation())
+    starts = []
+    optimizer = GraspOptimizer(geometry, contact, mug.sdf, params)
+    original = optimizer._descend
+    optimizer._descend = lambda q: (starts.append(np.array(q)), original(q))[1]
+    first = optimizer.optimize(start)
+    assert len(starts) == 4 and np.array_equal(starts[0], start)
+    for q in starts[1:]:
+        palm_mm, angle_deg, joint_rms = pose_error(hand, q, start)
+        assert 0.0 < palm_mm <= 10.0 + 1e-9 and 0.0 < angle_deg <= 10.0 + 1e-9 and joint_rms == 0.0
+    used = GraspOptimizer(geometry, contact, mug.sdf, params)
+    used.optimize(perturb(hand, demos[0], np.random.default_rng(8), Perturbation()))
+    again = used.optimize(start)
+    assert np.array_equal(again.qpos, first.qpos) and again.iterations == first.iterations
+    offsets = [q[:3] - start[:3] for q in starts[1:4]]
+    other = start.copy()
+    other[0] += 1e-4
+    starts.clear()
+    optimizer.optimize(other)
+    assert not np.allclose(starts[1][:3] - other[:3], offsets[0])
+
+
+def test_an_equivalent_pose_satisfies_the_map_where_it_says(mug, barrett_demos):
+    """equivalent_pose: held at the demonstration's own palm position it returns the
+    demonstration (no label differs); walking off it, every pose it returns has L_grasp
+    within its bound on a fresh optimizer of the same map, its palm at one of the offsets
+    (within 0.1 mm) and no more than the bound's penetration."""
+    hand, demos = barrett_demos
+    params = strict_demo_params()
+    geometry = HandGeometry.from_hand(hand, params)
+    walked = 0
+    for demo in demos[:4]:
+        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), params, 0)
+        optimizer = GraspOptimizer(geometry, contact, mug.sdf, params)
+        if optimizer.evaluate(demo)[1] > 1e-9:
+            continue  # the demonstration sinks into the object a little: L_grasp > 0 there
+        still = equivalent_pose(optimizer, mug, hand, demo, np.array([1.0, 0.0, 0.0]), (0.0,))
+        assert still is not None and still.palm_mm < 1e-6 and still.labels_differing == 0
+        assert still.attractive == int(demo_contact_map(mug, hand, demo).attractive.sum())
+        for direction in np.eye(3):
+            offsets = (0.0005, 0.001, 0.002)
+            pose = equivalent_pose(optimizer, mug, hand, demo, direction, offsets)
+            if pose is None:
+                continue
+            fresh = GraspOptimizer(geometry, contact, mug.sdf, params)
+            assert fresh.evaluate(pose.qpos)[1] <= 1e-9 and pose.l_grasp <= 1e-9
+            assert pose.penetration_mm <= 2.0
+            assert min(abs(pose.palm_mm - 1e3 * offset) for offset in offsets) < 0.1
+            walked += 1
+    assert walked > 0, "no demonstration allowed even a 0.5 mm walk"

@@ -21,6 +21,7 @@ from pipeline.tasks import (
     ContactTask,
     HandGeometry,
     Kinematics,
+    PalmPositionTask,
     PenetrationLimit,
     PenetrationTask,
     SelfCollisionTask,
@@ -163,6 +164,21 @@ def test_penetration_task_and_limit_rows_match_finite_differences(hand):
     allowed = np.maximum(state["near_dist"][keep] + params.penetration_allowance_m, 0.0)
     assert np.allclose(constraint.h[:n_hand], allowed)
     assert np.all(constraint.h >= 0)  # dq = 0 is always feasible
+
+
+def test_palm_position_task_jacobian_matches_finite_differences(hand):
+    """PalmPositionTask: the palm body's translational Jacobian against central
+    differences, tolerance 1e-6 (weight 1e4, so residuals are 100 x metres), and a zero
+    residual at its own target."""
+    params = OptimizeParams()
+    rng, geometry, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 0)
+    palm = int(hand.model.jnt_bodyid[0])
+    task = PalmPositionTask(kinematics, palm, configuration.data.xpos[palm] + rng.normal(size=3) * 0.01, 1e4)
+    numeric = finite_difference(task, configuration, qpos)
+    assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
+    assert np.abs(task.compute_error(configuration)).max() > 1e-3
+    at_target = PalmPositionTask(kinematics, palm, configuration.data.xpos[palm], 1e4)
+    assert np.abs(at_target.compute_error(configuration)).max() == 0.0
 
 
 def test_self_collision_task_jacobian_matches_finite_differences(hand):

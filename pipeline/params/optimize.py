@@ -104,11 +104,29 @@ class OptimizeParams:
     no-deeper penetration rows steps are rarely refused, and 1e-3 spent ~40 % more
     iterations on a creeping tail (mean L 0.018 vs 0.027 at 1e-2; before those rows,
     1e-3 ended at 0.043)."""
-    absolute_tolerance: float = 1e-6
+    absolute_tolerance: float = 1e-9
     """Stop once L is below this (L's units: weight x m^2; with lambda_a / N_a ~ 3, one
-    attractive point 0.6 mm off gives ~1e-6; maps from specs end near 1e-2): with a
-    tolerance band L nearly vanishes on a whole set of poses, and relative decreases of
-    a vanishing L would only slide the hand along it."""
+    attractive point 0.6 mm off gives ~1e-6; maps from specs end near 1e-2, so only
+    demo maps with a tolerance band get here). With a band, L nearly vanishes on poses
+    around the demonstration, and at 1e-6 the loop stopped on their edge, a few points
+    still 0.5 mm outside the band: on the recovery benchmark's 50 issue-size trials per
+    hand (8192-point maps) 1e-9 recovered 36 / 56 / 24 % (allegro / barrett / human20)
+    against 34 / 54 / 16 % at 1e-6, for ~25 % more iterations."""
+    restarts: int = 0
+    """Besides the given start, optimize from this many palm poses drawn around it (the
+    joints as given; ``restart_translation_m``, ``restart_rotation_deg``) and return the
+    result of least L within ``max_penetration_m``: a multi-start search where L has
+    local minima a start's error apart, as a demo map's does for a start 2 cm and 20 deg
+    off (benchmarks/bench_optimize_recovery.py). Each restart costs one more
+    optimization, so D is refined with 0, the paper's single descent. The draws are
+    seeded by the start's own qpos: a grasp's result does not depend on the process or
+    the order it runs in."""
+    restart_translation_m: float = 0.02
+    """A restart's palm shift, uniform in [0, this] along a uniformly random direction,
+    metres (the recovery protocol's start error)."""
+    restart_rotation_deg: float = 20.0
+    """A restart's palm turn about its origin, uniform in [0, this] about a uniformly random
+    axis, degrees (the recovery protocol's start error)."""
     grid_sdf_in_iterations: bool = False
     """Object SDF from its trilinear grid alone inside the iterations (no exact mesh
     queries near the surface, p99 error < 0.5 mm); the returned grasp's residual and
