@@ -23,7 +23,7 @@ drive-out variant on other demonstrations: the 50 grasps of D whose demo maps at
 Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
 drawn around the start, the result of least L kept), and a probe for poses the map cannot
 tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
-while the map stays satisfied), a bound on what any optimizer of this map can reach.
+while the map's terms stay as low as at the demonstration).
 Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
 """
 
@@ -452,10 +452,12 @@ penetration; where L_grasp at the demonstration itself is larger (the column *L_
 the demonstration > {EQUIVALENCE_BOUND:g}*: it sinks a few hundredths of a millimetre into
 the object, and surface points inside a part count), at most that. *Off the criterion*: the demonstrations
 with such a pose {CRITERION.palm_mm:g} mm or {CRITERION.angle_deg:g} deg or more away from
-them. The optimizer stops at such a pose at once, and any method that sees only the map
-has to tell two poses apart whose own demo maps differ in the labels counted (their
-farthest pose per demonstration; median (range)). A lower bound: six straight walks, not
-a search of the whole set.
+them. Such a pose costs the map's terms no more than the demonstration, so only the other
+terms (thumb, intersection) and the search's path decide between the two; a method that
+sees only the map has to tell apart two poses whose own demo maps differ in the labels
+counted (their farthest pose per demonstration; median (range)). Not a bound on the
+success rate (a start need not lead to such a pose), and a lower bound on such poses: six
+straight walks, not a search of the whole set.
 
 {markdown_table(["hand", "map points", "demonstrations", f"L_grasp at the demonstration > {EQUIVALENCE_BOUND:g}",
                  "off the criterion",
