@@ -171,7 +171,7 @@ def test_palm_position_task_jacobian_matches_finite_differences(hand):
     differences, tolerance 1e-6 (weight 1e4, so residuals are 100 x metres), and a zero
     residual at its own target."""
     params = OptimizeParams()
-    rng, geometry, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 0)
+    rng, _, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 0)
     palm = int(hand.model.jnt_bodyid[0])
     task = PalmPositionTask(kinematics, palm, configuration.data.xpos[palm] + rng.normal(size=3) * 0.01, 1e4)
     numeric = finite_difference(task, configuration, qpos)
