@@ -184,7 +184,8 @@ def equivalence(task: tuple) -> tuple[float, list[tuple[float, float, int, int]]
         params = strict_demo_params(contact_params, dataclasses.replace(OptimizeParams(), **_caps(points)))
         _CACHE[key] = (hand, PreparedObject.load(Path(prepare_dir)), params, HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[key]
-    contact = ContactPoints.select(demo_contact_map(obj, hand, demo, contact_params), params, 0)
+    demo_map = demo_contact_map(obj, hand, demo, contact_params)
+    contact = ContactPoints.select(demo_map, params, 0)
     optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
     # The demonstration may sink a few hundredths of a millimetre into the object, which
     # the map's terms count (surface points inside a part): a pose that satisfies the map
@@ -192,7 +193,8 @@ def equivalence(task: tuple) -> tuple[float, list[tuple[float, float, int, int]]
     demo_l_grasp = optimizer.evaluate(demo)[1]
     found = []
     for direction in EQUIVALENCE_DIRECTIONS:
-        pose = equivalent_pose(optimizer, obj, hand, demo, direction, EQUIVALENCE_OFFSETS_M, contact_params,
+        pose = equivalent_pose(optimizer, obj, hand, demo, demo_map, direction, EQUIVALENCE_OFFSETS_M,
+                               contact_params,
                                l_grasp_bound=max(EQUIVALENCE_BOUND, demo_l_grasp))
         if pose is not None:
             found.append((pose.palm_mm, pose.angle_deg, pose.labels_differing, pose.attractive))

@@ -403,14 +403,13 @@ def perturb_palm(qpos: np.ndarray, rng: np.random.Generator, translation_m: floa
     uniformly random direction and turned by an angle uniform in [0, ``rotation_deg``]
     about a uniformly random axis (world frame, about the palm's origin); joints as given."""
     q = np.array(qpos, dtype=float)
-    adr = palm_adr
     shift = rng.normal(size=3)
-    q[adr:adr + 3] += rng.uniform(0.0, translation_m) * shift / np.linalg.norm(shift)
+    q[palm_adr:palm_adr + 3] += rng.uniform(0.0, translation_m) * shift / np.linalg.norm(shift)
     axis = rng.normal(size=3)
     turn, turned = np.zeros(4), np.zeros(4)
     mujoco.mju_axisAngle2Quat(turn, axis / np.linalg.norm(axis), np.radians(rng.uniform(0.0, rotation_deg)))
-    mujoco.mju_mulQuat(turned, turn, q[adr + 3:adr + 7])
-    q[adr + 3:adr + 7] = turned
+    mujoco.mju_mulQuat(turned, turn, q[palm_adr + 3:palm_adr + 7])
+    q[palm_adr + 3:palm_adr + 7] = turned
     return q
 
 

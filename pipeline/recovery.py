@@ -263,8 +263,9 @@ def strict_demo_params(contact_params: ContactParams | None = None,
                                max_iterations=100, restarts=0)
 
 
-def equivalent_pose(optimizer: Any, obj: Any, hand: Any, demo: np.ndarray, direction: np.ndarray,
-                    offsets_m: tuple[float, ...], contact_params: ContactParams | None = None,
+def equivalent_pose(optimizer: Any, obj: Any, hand: Any, demo: np.ndarray, demo_map: Any,
+                    direction: np.ndarray, offsets_m: tuple[float, ...],
+                    contact_params: ContactParams | None = None,
                     l_grasp_bound: float = 1e-9, pin_weight: float = 1e4,
                     seed: int = 0) -> EquivalentPose | None:
     """The farthest pose along ``direction`` at which the demonstration's map is still
@@ -274,9 +275,9 @@ def equivalent_pose(optimizer: Any, obj: Any, hand: Any, demo: np.ndarray, direc
     at the first offset where L_grasp, the map's own terms, ends above ``l_grasp_bound``
     or the pose penetrates deeper than the optimizer's bound.
 
-    ``optimizer`` is a ``GraspOptimizer`` on the demonstration's own map (``demo_contact_map``
-    with ``contact_params``, default ``ContactParams()``, and ``seed``), usually with
-    :func:`strict_demo_params`, under which L_grasp vanishes at the demonstration unless
+    ``demo_map`` is the demonstration's own map (``demo_contact_map`` with ``contact_params``,
+    default ``ContactParams()``, and ``seed``) and ``optimizer`` a ``GraspOptimizer`` on
+    it, usually with :func:`strict_demo_params`, under which L_grasp vanishes at the demonstration unless
     it sinks into the object. With ``l_grasp_bound`` at least L_grasp there, the map's
     terms cannot rank the demonstration above the pose found; the pose's own demo map
     counts the labels that tell the two apart. Returns None where no offset satisfies
@@ -305,9 +306,7 @@ def equivalent_pose(optimizer: Any, obj: Any, hand: Any, demo: np.ndarray, direc
     if found is None:
         return None
     result, l_grasp = found
-    contact_params = contact_params or ContactParams()
-    demo_map = demo_contact_map(obj, hand, demo, contact_params, seed)
-    own_map = demo_contact_map(obj, hand, result.qpos, contact_params, seed)
+    own_map = demo_contact_map(obj, hand, result.qpos, contact_params or ContactParams(), seed)
     return EquivalentPose(result.qpos, *pose_error(hand, result.qpos, demo), l_grasp=float(l_grasp),
                           penetration_mm=float(result.penetration_mm),
                           labels_differing=int(np.count_nonzero(own_map.labels != demo_map.labels)),

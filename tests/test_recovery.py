@@ -289,16 +289,17 @@ def test_an_equivalent_pose_satisfies_the_map_where_it_says(mug, barrett_demos):
     geometry = HandGeometry.from_hand(hand, params)
     walked = 0
     for demo in demos[:4]:
-        contact = ContactPoints.select(demo_contact_map(mug, hand, demo), params, 0)
+        demo_map = demo_contact_map(mug, hand, demo)
+        contact = ContactPoints.select(demo_map, params, 0)
         optimizer = GraspOptimizer(geometry, contact, mug.sdf, params)
         if optimizer.evaluate(demo)[1] > 1e-9:
             continue  # the demonstration sinks into the object a little: L_grasp > 0 there
-        still = equivalent_pose(optimizer, mug, hand, demo, np.array([1.0, 0.0, 0.0]), (0.0,))
+        still = equivalent_pose(optimizer, mug, hand, demo, demo_map, np.array([1.0, 0.0, 0.0]), (0.0,))
         assert still is not None and still.palm_mm < 1e-6 and still.labels_differing == 0
         assert still.attractive == int(demo_contact_map(mug, hand, demo).attractive.sum())
         for direction in np.eye(3):
             offsets = (0.0005, 0.001, 0.002)
-            pose = equivalent_pose(optimizer, mug, hand, demo, direction, offsets)
+            pose = equivalent_pose(optimizer, mug, hand, demo, demo_map, direction, offsets)
             if pose is None:
                 continue
             fresh = GraspOptimizer(geometry, contact, mug.sdf, params)
