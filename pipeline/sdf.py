@@ -6,9 +6,11 @@ Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
   triangles finds the nearest triangle of the whole mesh by branch and bound (2.7-4.7x the
   KD-tree candidates below on the optimizer's 45-point calls, 9-10x on points spread
   around the object: bench_prepare.md). Without numba, candidate triangles come from a
-  KD-tree over dense surface samples (every triangle owns a sample at its centroid and near
-  each corner); they usually hold the nearest triangle but not always (misses of up to
-  0.6 mm near the surface of the bundled objects, a sign flip in 100,000 points). The sign
+  KD-tree over dense surface samples (the centroid and a point near each corner of every
+  triangle of the surface split to edges of at most 5 mm, each naming the mesh triangle it
+  lies on); they usually hold the nearest triangle but not always (misses of up to 0.6 mm
+  near the surface of the bundled objects, a sign flip in 100,000 points). Both test the
+  mesh's own triangles. The sign
   comes from the angle-weighted pseudo-normal of the closest feature (face, edge or
   vertex), which is exact for a closed, consistently wound mesh (Baerentzen and Aanaes
   2005) and needs no ray casting.
@@ -86,6 +88,12 @@ def closest_point_on_triangles(
     return closest, feature
 
 
+SLIVER_AREA_M2 = 1e-12
+"""Triangles smaller than this (a square micrometre) weigh in the pseudo-normals of their
+edges and corners in proportion to their area: a cross product of edges whose length
+rounds away carries no direction."""
+
+
 class MeshDistance:
     """Exact signed distance, closest point and outward direction for a triangle mesh.
 
@@ -97,42 +105,44 @@ class MeshDistance:
     """
 
     def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float = 0.005, candidates: int = 8):
-        # Long, skinny triangles (revolved profiles, caps) would hide behind the samples of
-        # their neighbours: split every edge longer than max_edge_m first. The split surface
-        # is the same surface, so distances and signs do not change.
-        vertices, faces = trimesh.remesh.subdivide_to_size(
-            np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), max_edge_m)
-        fine = trimesh.Trimesh(vertices, faces, process=False)
-        self.vertices = np.asarray(fine.vertices, dtype=np.float64)
-        self.faces = np.asarray(fine.faces, dtype=np.int64)
+        surface = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
+        self.vertices = np.asarray(surface.vertices, dtype=np.float64)
+        self.faces = np.asarray(surface.faces, dtype=np.int64)
         self.candidates = candidates
-        tri = self.vertices[self.faces]  # (F,3,3)
-        face_normals = np.asarray(fine.face_normals, dtype=np.float64)
+        face_normals = np.asarray(surface.face_normals, dtype=np.float64)
 
-        # Pseudo-normals: faces as is; edges the sum of their two faces; vertices weighted
-        # by angle. Both sums are also weighted by area: the normal of a near-degenerate
-        # sliver is numerical noise and must not decide a sign.
-        area = np.asarray(fine.area_faces)[:, None]
-        edge_normals = np.zeros((len(fine.edges_unique), 3))
-        np.add.at(edge_normals, fine.faces_unique_edges.reshape(-1), np.repeat(face_normals * area, 3, axis=0))
+        # Pseudo-normals (Baerentzen and Aanaes 2005): faces as is; edges the sum of their two
+        # faces; vertices the sum of their faces weighted by the face's angle there. Only
+        # those weights make the sign exact: weighting by area as well gave 162 sign errors
+        # in 6000 points around the knife, whose vertices join triangles of very different
+        # sizes. A sliver below SLIVER_AREA_M2, whose normal is rounding noise, counts less.
+        trust = np.minimum(np.asarray(surface.area_faces) / SLIVER_AREA_M2, 1.0)[:, None]
+        edge_normals = np.zeros((len(surface.edges_unique), 3))
+        np.add.at(edge_normals, surface.faces_unique_edges.reshape(-1), np.repeat(face_normals * trust, 3, axis=0))
         vertex_normals = np.zeros_like(self.vertices)
-        weights = np.asarray(fine.face_angles) * area  # (F,3)
+        weights = np.asarray(surface.face_angles) * trust  # (F,3)
         np.add.at(vertex_normals, self.faces.reshape(-1), (face_normals[:, None, :] * weights[:, :, None]).reshape(-1, 3))
         self._face_normals = face_normals
         self._edge_normals = edge_normals
         self._vertex_normals = vertex_normals
-        self._faces_unique_edges = np.asarray(fine.faces_unique_edges)
+        self._faces_unique_edges = np.asarray(surface.faces_unique_edges)
         # Pseudo-normal of every (face, closest feature) in feature-code order, so a query
         # picks its normal with one gather: face, vertices a b c, edges ab bc ca.
         self._feature_normals = np.concatenate(
             [face_normals[:, None], vertex_normals[self.faces], edge_normals[self._faces_unique_edges]],
             axis=1)  # (F, 7, 3)
 
-        # Samples: the centroid and a point near each corner of every (small) triangle.
+        # Samples: the centroid and a point near each corner of every triangle of the surface
+        # split to edges of at most max_edge_m, each naming the mesh face it lies on. Long,
+        # skinny triangles (revolved profiles, caps) would otherwise hide behind the samples
+        # of their neighbours. Only the samples come from the split: the queries test the
+        # mesh's own faces (a fifth as many for the bundled objects, a shallower tree).
+        split_vertices, split_faces, parent = trimesh.remesh.subdivide_to_size(
+            self.vertices, self.faces, max_edge_m, return_index=True)
+        tri = split_vertices[split_faces]  # (S,3,3)
         bary = np.array([[1 / 3, 1 / 3, 1 / 3], [0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]])
-        samples = np.einsum("sk,fkd->fsd", bary, tri).reshape(-1, 3)
-        self._sample_faces = np.repeat(np.arange(len(self.faces)), len(bary))
-        self._samples = samples
+        self._samples = np.einsum("sk,fkd->fsd", bary, tri).reshape(-1, 3)
+        self._sample_faces = np.repeat(np.asarray(parent, dtype=np.int64), len(bary))
         self._kd_tree: cKDTree | None = None
         self._bvh: tuple | None = None
 

@@ -154,8 +154,17 @@ def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
     inside = reference[3]
     assert 0 < inside.sum() < len(points)  # both inside and outside the grid
     assert np.array_equal(compiled[3], inside)
-    for a, b in zip(compiled[4], reference[4]):  # the triangle pass on the same candidates
-        assert np.allclose(a, b, rtol=0, atol=1e-12)
+    # The triangle pass on the same candidates: distances and closest points to rounding;
+    # the direction (point - closest) / distance to rounding over the distance; of two
+    # triangles equally near (a shared edge or corner) either may be named.
+    (dist, closest, direction, face), (want_dist, want_closest, want_direction, want_face) = compiled[4], reference[4]
+    assert np.allclose(dist, want_dist, rtol=0, atol=1e-12)
+    assert np.allclose(closest, want_closest, rtol=0, atol=1e-12)
+    assert np.all(np.abs(direction - want_direction).max(axis=1) <= 1e-15 / np.maximum(np.abs(want_dist), 1e-9) + 1e-12)
+    other = face != want_face
+    corners = exact.vertices[exact.faces[face[other]]]  # (K, 3, 3)
+    tied, _ = closest_point_on_triangles(points[other], corners[:, 0], corners[:, 1], corners[:, 2])
+    assert np.allclose(np.linalg.norm(points[other] - tied, axis=1), np.abs(want_dist[other]), rtol=0, atol=1e-12)
     for a, b in zip(compiled[1], reference[1]):  # grid alone inside it
         assert np.allclose(a[inside], b[inside], rtol=0, atol=1e-12)
     for got, want in zip(compiled[:3], reference[:3]):
