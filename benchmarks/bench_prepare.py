@@ -111,7 +111,8 @@ def small_call_rows(root: Path, size: int = 45, calls: int = 400) -> list[list[o
                     fn(batch)
                 best = min(best, time.perf_counter() - start)
             timings.append(1e6 * best / calls)
-        rows.append([name, len(exact.faces), size, timings[0], timings[1], timings[1] / timings[0]])
+        rows.append([name, len(exact.faces), len(exact._samples), size, timings[0], timings[1],
+                     timings[1] / timings[0]])
     return rows
 
 
@@ -134,7 +135,8 @@ def main() -> None:
         markdown_table(["object", "points", "method", "n", "points/s", "max err mm", "p99 err mm", "sign flips"], sdf),
         "Calls of the optimizer's size (45 points within ~2 mm of the surface; best of 3 passes over 400 "
         "calls): the exact query against its baseline, the KD-tree candidates, in the same run.",
-        markdown_table(["object", "faces (split)", "points per call", "exact us per call",
+        markdown_table(["object", "triangles (both test these)", "KD-tree samples (5 mm split)", "points per call",
+                        "exact us per call",
                         "KD-tree candidates us per call", "speed-up"], small),
         "## Choice",
         "ObjectSDF: a trilinear grid (<= 3 mm cells) answers most queries; points within one cell of "
