@@ -106,6 +106,10 @@ class MeshDistance:
 
     def __init__(self, mesh: trimesh.Trimesh, max_edge_m: float = 0.005, candidates: int = 8):
         surface = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
+        # The edge and corner pseudo-normals need the triangles joined at shared corners: a
+        # triangle soup (an STL read without merging) gets its coincident corners merged. The
+        # faces keep their order, so the face index of an answer is the mesh's.
+        surface.merge_vertices()
         self.vertices = np.asarray(surface.vertices, dtype=np.float64)
         self.faces = np.asarray(surface.faces, dtype=np.int64)
         self.candidates = candidates

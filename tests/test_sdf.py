@@ -173,6 +173,22 @@ def test_compiled_queries_equal_the_numpy_ones(monkeypatch):
         assert np.array_equal(np.sign(got[0][clear]), np.sign(want[0][clear]))
 
 
+def test_a_triangle_soup_keeps_its_signs(knife):
+    """The same knife as separate triangles (an STL read without merging its corners): the
+    pseudo-normals join them again, so the sign is inside-negative wherever the merged mesh
+    has it, and the answer names the same triangles."""
+    soup = trimesh.Trimesh(knife.triangles.reshape(-1, 3), np.arange(3 * len(knife.faces)).reshape(-1, 3), process=False)
+    rng = np.random.default_rng(13)
+    points = np.concatenate([knife.sample(2000, seed=14) + rng.normal(scale=0.003, size=(2000, 3)),
+                             rng.uniform(knife.bounds[0] - 0.1, knife.bounds[1] + 0.1, size=(2000, 3))])
+    dist, _, _, face = MeshDistance(soup).query_with_faces(points)
+    want_dist, _, _, want_face = MeshDistance(knife).query_with_faces(points)
+    clear = np.abs(want_dist) > 1e-4
+    assert np.array_equal(dist[clear] < 0, knife.contains(points[clear]))
+    assert np.allclose(dist, want_dist, rtol=0, atol=1e-12)
+    assert np.mean(face == want_face) > 0.99  # ties between equally near triangles aside
+
+
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_compiled_exact_query_finds_the_nearest_triangle_of_the_whole_mesh(knife):
     """The bounding-volume hierarchy prunes no triangle that matters: near the blade, deep
