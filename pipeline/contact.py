@@ -224,7 +224,7 @@ def contactdb_values(obj, path: Path, points: np.ndarray, params: ContactParams)
     from pipeline.sdf import MeshDistance
 
     mesh, vertex_values = read_contactdb_ply(path)
-    distance = MeshDistance(mesh, max_edge_m=np.inf)  # no split: faces index the PLY's own vertices
+    distance = MeshDistance(mesh)  # its answers name the PLY's own faces
     gap, closest, _, face = distance.query_with_faces(points)
     back = obj.sdf.signed_distance(np.asarray(mesh.vertices))
     mean_gap, mean_back = float(np.abs(gap).mean()), float(np.abs(back).mean())
