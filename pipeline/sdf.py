@@ -140,7 +140,7 @@ class MeshDistance:
         # split to edges of at most max_edge_m, each naming the mesh face it lies on. Long,
         # skinny triangles (revolved profiles, caps) would otherwise hide behind the samples
         # of their neighbours. Only the samples come from the split: the queries test the
-        # mesh's own faces (a fifth as many for the bundled objects, a shallower tree).
+        # mesh's own faces (5-80x fewer for the bundled objects: a shallower tree).
         split_vertices, split_faces, parent = trimesh.remesh.subdivide_to_size(
             self.vertices, self.faces, max_edge_m, return_index=True)
         tri = split_vertices[split_faces]  # (S,3,3)
