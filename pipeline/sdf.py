@@ -126,14 +126,10 @@ class MeshDistance:
         vertex_normals = np.zeros_like(self.vertices)
         weights = np.asarray(surface.face_angles) * trust  # (F,3)
         np.add.at(vertex_normals, self.faces.reshape(-1), (face_normals[:, None, :] * weights[:, :, None]).reshape(-1, 3))
-        self._face_normals = face_normals
-        self._edge_normals = edge_normals
-        self._vertex_normals = vertex_normals
-        self._faces_unique_edges = np.asarray(surface.faces_unique_edges)
         # Pseudo-normal of every (face, closest feature) in feature-code order, so a query
         # picks its normal with one gather: face, vertices a b c, edges ab bc ca.
         self._feature_normals = np.concatenate(
-            [face_normals[:, None], vertex_normals[self.faces], edge_normals[self._faces_unique_edges]],
+            [face_normals[:, None], vertex_normals[self.faces], edge_normals[surface.faces_unique_edges]],
             axis=1)  # (F, 7, 3)
 
         # Samples: the centroid and a point near each corner of every triangle of the surface
