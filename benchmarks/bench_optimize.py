@@ -1,7 +1,7 @@
 """Optimize throughput and quality on a sampled D, against scipy's least_squares.
 
 Candidate: :func:`pipeline.optimize.optimize_grasps` (LM steps through ``mink.solve_ik``
-with daqp, analytic Jacobians, workers in spawned processes) on a D that the sampler
+with daqp, analytic Jacobians, worker processes) on a D that the sampler
 makes for the bundled mug and the Allegro hand, against the mug's ``use`` spec.
 Baseline, same run: the same objective (fixed-length residual vector: every contact
 point, every hand sample, the thumb point) solved per grasp by
@@ -9,7 +9,8 @@ point, every hand sample, the thumb point) solved per grasp by
 differences), final residuals compared grasp by grasp. Also reported: L_grasp decrease
 vs the unoptimized input, penetration, iterations, CPU seconds (the machine is shared:
 grasps per CPU-second move less with the load than grasps per second), the steady rate
-of one warm optimizer (no process start-up) and the start-up cost of two workers, from
+of one warm optimizer (no process start-up) and the start-up cost of two workers (forked,
+as the stage starts them here, and spawned, as on macOS or from a threaded process), from
 which the time of a 2048-grasp D on 2 cores is estimated; then that time measured: a
 full-size D of the same object and hand optimized on 2 workers for each of the object's
 intents. Run as
@@ -19,12 +20,14 @@ intents. Run as
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import pickle
 import resource
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import mujoco
 import numpy as np
@@ -139,6 +142,7 @@ def cpu_seconds() -> float:
 
 
 def main() -> None:
+    import pipeline.optimize as optimize_module
     from pipeline import kernels
     from pipeline.contact import build_contact_map
     from pipeline.hands import load_hand
@@ -155,10 +159,11 @@ def main() -> None:
         PrepareParams,
         SampleParams,
     )
-    from pipeline.sample import sample_grasps
+    from pipeline.sample import release_workers, sample_grasps
     from pipeline.sdf import portable_sdf
     from pipeline.tasks import ContactPoints, HandGeometry
     from pipeline.threads import blas_threads, one_blas_thread
+    from pipeline.workers import worker_context
 
     hand = load_hand(HAND)
     params = OptimizeParams()
@@ -249,10 +254,15 @@ def main() -> None:
         payload.write_bytes(pickle.dumps((geometry, contact, portable_sdf(obj.sdf), params, all_qpos[:2])))
         cold = process_start(payload, tmp / "empty_numba_cache")
         cached = process_start(payload, None)
-        start = time.perf_counter()
-        optimize_qpos(geometry, contact, obj.sdf, all_qpos[:2], params, workers=2, chunk=1)
-        # Two grasps on two workers: the start-up plus about one grasp's time.
-        startup = time.perf_counter() - start - warm_seconds / len(D)
+        stage_start = worker_context().get_start_method()
+        startups = {}
+        for method in dict.fromkeys((stage_start, "spawn")):
+            with mock.patch.object(optimize_module, "worker_context", lambda m=method: multiprocessing.get_context(m)):
+                start = time.perf_counter()
+                optimize_qpos(geometry, contact, obj.sdf, all_qpos[:2], params, workers=2, chunk=1)
+            # Two grasps on two workers: the start-up plus about one grasp's time.
+            startups[method] = time.perf_counter() - start - warm_seconds / len(D)
+        startup = startups[stage_start]
         same = (np.array_equal([r.residual for r in warm_results], runs[2].scores["residual"])
                 and np.array_equal([r.penetration_mm for r in warm_results], runs[2].scores["penetration_mm"]))
 
@@ -301,6 +311,8 @@ def main() -> None:
         # The goal itself: a full-size D (the sampler's defaults), every grasp optimized by the
         # stage's function on 2 workers, start-up included.
         full_D = sample_grasps(obj, hand, tmp / "sample_full", SampleParams(), seed=0, workers=2)
+        release_workers()  # as in a process that runs the optimize stage alone (no sampling pool)
+        full_start = worker_context().get_start_method()
         full_rows = []
         for intent in FULL_SIZE_INTENTS:
             start, cpu = time.perf_counter(), cpu_seconds()
@@ -338,13 +350,13 @@ cores for Allegro.
   empty numba cache (every kernel compiled, once per machine and source version), {cached[1]:.2f} s
   with the cache filled; a second grasp {cached[2]:.3f} s.
 
-- Start-up of 2 spawned workers (imports, optimizer, exact mesh query): {startup:.2f} s.
+- Start-up of 2 workers ({stage_start}ed, as the stage starts them here: `pipeline.workers.worker_context`): {startup:.2f} s{"" if stage_start == "spawn" else f"; spawned (imports, optimizer, exact mesh query), as on macOS or from a process with other threads: {startups['spawn']:.2f} s"}.
   Estimate for a 2048-grasp D on 2 cores, each at the warm optimizer's rate per CPU-second
   with one BLAS thread (as the workers run):
   {startup:.1f} + 2048 / (2 x {len(D) / warm_cpu:.1f}) = {estimate:.0f} s, {2048 / estimate:.0f} grasps/s
   (goal: 50 grasps/s).
 - Measured at full size in this run: the sampler's default D of the same object and hand
-  ({len(full_D)} grasps), every grasp optimized by the stage's `optimize_grasps` on 2 workers
+  ({len(full_D)} grasps), every grasp optimized by the stage's `optimize_grasps` on 2 {full_start}ed workers
   (start-up included), one contact map per intent:
 
 {markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",

@@ -201,7 +201,8 @@ def main() -> None:
                               "legality checks/s", "max |diff|", "compared"], rate_rows)
             + "\n\n## Whole stage (default parameters), 1 and 2 workers\n\n"
             "Each hand runs the stage with `workers=1` (this process alone) and `workers=2` (this "
-            "process plus one spawned worker; the chunks go to whoever is free) back to back. "
+            "process plus one worker process, forked where `pipeline.workers.worker_context` "
+            "allows, else spawned; the chunks go to whoever is free) back to back. "
             "`worker`: `started` where the run started its worker (the first 2-worker run of this "
             "process: `wall s` includes the worker's start-up, and `start-up s` is the time from "
             "starting it until it had imported everything; this process samples meanwhile), "

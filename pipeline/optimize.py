@@ -36,7 +36,9 @@ joints keep their own limits as inequalities, and MuJoCo's equality residual cor
 drift; the result lies in the coupled subspace to the QP's tolerance, and the
 independent DOFs are read back with ``hand.dofs_from_joints``.
 
-Grasps run in spawned worker processes (``workers``), each holding one optimizer.
+Grasps run in worker processes (``workers``), each holding one optimizer; they are forked
+where that is safe (``pipeline.workers.worker_context``), so they start with this process's
+imports and compiled kernels.
 """
 
 from __future__ import annotations
@@ -44,7 +46,6 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import logging
-import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -74,7 +75,7 @@ from pipeline.tasks import (
     ThumbContactTask,
 )
 from pipeline.threads import one_blas_thread, use_one_blas_thread
-from pipeline.workers import load_payload, payload_file
+from pipeline.workers import load_payload, payload_file, worker_context
 
 log = logging.getLogger("contactgrasp.optimize")
 
@@ -479,7 +480,7 @@ def _run_chunk(qpos: np.ndarray) -> list[GraspResult]:
 def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sdf: Any,
                   qpos: np.ndarray, params: OptimizeParams, workers: int = 1,
                   chunk: int | None = None, description: str = "optimize") -> list[GraspResult]:
-    """Optimizes M configurations (M, nq); ``workers`` > 1 uses spawned processes.
+    """Optimizes M configurations (M, nq); ``workers`` > 1 uses worker processes.
 
     Results come back in input order and do not depend on ``workers``. ``chunk`` grasps
     go to a worker at a time; by default about 8 chunks per worker (at most 16 grasps),
@@ -494,7 +495,7 @@ def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sd
         # As in a worker: more BLAS threads only spin on the optimizer's 22-column matrices.
         with one_blas_thread():
             return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
-    context = multiprocessing.get_context("spawn")
+    context = worker_context()
     results: list[GraspResult] = []
     with payload_file((hand_geometry, contact, portable_sdf(object_sdf), params)) as path, \
             ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context,

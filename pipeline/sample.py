@@ -21,7 +21,7 @@ reach the target; a chain still gives at most ``keep_per_seed``.
 
 Approach points are seeded in chunks (``chunk_points``), each with its own random stream
 (``np.random.SeedSequence(seed, spawn_key=(chunk,))``) consumed in a fixed order. Whoever is
-free takes the next chunk: this process and, with ``workers`` > 1, spawned worker processes,
+free takes the next chunk: this process and, with ``workers`` > 1, worker processes,
 while D may still need it. D is the shortest run of chunks from the first that reaches
 ``min_grasps``, merged in chunk order: the same inputs and seed give bitwise the same D,
 whatever the number of workers. The worker processes stay for the process's later stage
@@ -55,7 +55,7 @@ from pipeline.params.sample import SampleParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
 from pipeline.threads import one_blas_thread, use_one_blas_thread
-from pipeline.workers import load_payload, payload_file
+from pipeline.workers import load_payload, payload_file, worker_context
 
 log = logging.getLogger("contactgrasp.sample")
 
@@ -1999,18 +1999,19 @@ def _worker_chunk(call: int, payload_path: str, task: tuple[int, int, np.random.
 
 
 class _WorkerPool:
-    """Spawned sampling workers, kept for this process's later stage calls (as joblib's
-    reusable executor keeps its workers): a call after the first finds them started, so it
-    does not pay their imports and compiled-kernel loading again (~1.2 s of each worker's
-    ~1.6 s start-up). Each call sends its own start-up file; a worker builds that call's
-    sampler on its first chunk of it and keeps it until the next call or its exit.
+    """Sampling workers, kept for this process's later stage calls (as joblib's reusable
+    executor keeps its workers): a call after the first finds them started, so a spawned
+    worker does not pay its imports and compiled-kernel loading again (~1.2 s of its ~1.6 s
+    start-up; a forked one starts in hundredths of a second, see
+    ``pipeline.workers.worker_context``). Each call sends its own start-up file; a worker
+    builds that call's sampler on its first chunk of it and keeps it until the next call or
+    its exit.
     """
 
     def __init__(self, processes: int):
-        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        context = multiprocessing.get_context("spawn")
+        context = worker_context()
         self.processes, self.owner = processes, os.getpid()
         self.started_at = time.time()
         self.shared = context.Array("q", 2, lock=False)  # [call, bound], written by the lead only
@@ -2069,7 +2070,7 @@ _CALLS = itertools.count()  # stage calls of this process: the workers' key of t
 
 class _ChunkRunner:
     """Runs the chunks of a plan until D is complete: here, and with ``workers`` > 1 also in
-    ``workers - 1`` spawned processes (:class:`_WorkerPool`, started on entering the context
+    ``workers - 1`` worker processes (:class:`_WorkerPool`, started on entering the context
     unless an earlier call left them). Whoever is free takes the next chunk that D may still
     need (this process works meanwhile, so the workers' start-up overlaps useful work), and a
     chunk that D stops needing while it runs is abandoned. D's chunks are merged in their
@@ -2238,7 +2239,7 @@ def sample_grasps(obj: Any, hand: Any, out_dir: Path, params: SampleParams, seed
     object reaches the target without paying for the worst case everywhere.
 
     Each chunk has its own random stream (``np.random.SeedSequence(seed, spawn_key=(chunk,))``);
-    with ``workers`` > 1 chunks also run in ``workers - 1`` spawned processes. D is the
+    with ``workers`` > 1 chunks also run in ``workers - 1`` worker processes. D is the
     shortest run of chunks from the first that reaches the target, merged in chunk order, so it
     is bitwise the same for any ``workers``.
 

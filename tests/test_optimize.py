@@ -3,12 +3,14 @@ the object, lower L_grasp, and do not depend on the number of worker processes."
 
 from __future__ import annotations
 
+import multiprocessing
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+import pipeline.optimize as optimize_module
 from pipeline.errors import InputError, StageError
 from pipeline.grasps import GraspSet
 from pipeline.hands import load_hand
@@ -168,7 +170,11 @@ def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
     assert compared == 6
 
 
-def test_workers_do_not_change_results(mug, tmp_path):
+@pytest.mark.parametrize("method", [m for m in ("fork", "spawn") if m in multiprocessing.get_all_start_methods()])
+def test_workers_do_not_change_results(mug, tmp_path, method, monkeypatch):
+    """Two workers, forked or spawned (pipeline.workers.worker_context), give one process's
+    results bitwise."""
+    monkeypatch.setattr(optimize_module, "worker_context", lambda: multiprocessing.get_context(method))
     hand = load_hand("allegro")
     contact_map = region_contact_map(mug, np.array([0.03, -0.05, -0.01]), np.array([0.09, 0.05, 0.1]))
     grasps = grasps_around(mug, hand, 24, seed=1)  # two chunks of 16: both workers get work

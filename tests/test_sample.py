@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 
 import mujoco
 import numpy as np
@@ -513,11 +514,14 @@ def test_same_seed_gives_bitwise_the_same_D(prepared, tmp_path):
     assert not np.array_equal(first.extra["seed_point"][:1], other.extra["seed_point"][:1])
 
 
-def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypatch):
-    """The seeds' chunks and their streams do not depend on who runs them: a spawned worker
-    process running every chunk, or sharing them, changes nothing in D or in the written file."""
+@pytest.mark.parametrize("method", [m for m in ("fork", "spawn") if m in multiprocessing.get_all_start_methods()])
+def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypatch, method):
+    """The seeds' chunks and their streams do not depend on who runs them: a worker process,
+    forked or spawned (pipeline.workers.worker_context), running every chunk or sharing them,
+    changes nothing in D or in the written file."""
     import pipeline.sample as sample_module
 
+    monkeypatch.setattr(sample_module, "worker_context", lambda: multiprocessing.get_context(method))
     hand = load_hand("barrett")
     params = dataclasses.replace(SampleParams(), n_approach_points=8, chunk_points=4, min_grasps=40, n_steps=15)
     alone = sample_grasps(prepared, hand, tmp_path / "one", params, seed=5, workers=1)

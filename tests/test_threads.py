@@ -4,6 +4,8 @@ default threads ran the optimizer about 6x slower (see pipeline/threads.py)."""
 from __future__ import annotations
 
 import multiprocessing
+import sys
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
@@ -21,7 +23,7 @@ from pipeline.params.optimize import OptimizeParams
 from pipeline.sdf import portable_sdf
 from pipeline.tasks import ContactPoints, HandGeometry
 from pipeline.threads import blas_threads, one_blas_thread
-from pipeline.workers import load_payload, payload_file
+from pipeline.workers import load_payload, payload_file, worker_context
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -40,24 +42,49 @@ def attractive_vertices(obj: PreparedObject) -> SimpleNamespace:
                            labels=np.ones(len(points), dtype=np.int8), intent="use", source="test")
 
 
-def threads_in_a_worker(initializer, *initargs) -> int:
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=initializer,
+# Both ways the stages start their workers (pipeline.workers.worker_context); fork is
+# Linux's alone.
+START_METHODS = [m for m in ("fork", "spawn") if m in multiprocessing.get_all_start_methods()]
+
+
+def threads_in_a_worker(method, initializer, *initargs) -> int:
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context(method), initializer=initializer,
                              initargs=initargs) as pool:
         return pool.submit(blas_threads).result()
 
 
-def test_optimize_workers_run_one_blas_thread(bottle):
+@pytest.mark.parametrize("method", START_METHODS)
+def test_optimize_workers_run_one_blas_thread(bottle, method):
     hand, params = load_hand("allegro"), OptimizeParams()
     contact_map = attractive_vertices(bottle)
     payload = (HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
                portable_sdf(bottle.sdf), params)
     with payload_file(payload) as path:
-        assert threads_in_a_worker(optimize_module._init_worker, path) == 1
+        assert threads_in_a_worker(method, optimize_module._init_worker, path) == 1
 
 
-def test_sample_workers_run_one_blas_thread():
-    shared = multiprocessing.get_context("spawn").Array("q", 2, lock=False)
-    assert threads_in_a_worker(sample_module._init_worker, shared) == 1
+@pytest.mark.parametrize("method", START_METHODS)
+def test_sample_workers_run_one_blas_thread(method):
+    shared = multiprocessing.get_context(method).Array("q", 2, lock=False)
+    assert threads_in_a_worker(method, sample_module._init_worker, shared) == 1
+
+
+def test_workers_are_forked_only_from_a_linux_process_without_other_threads(monkeypatch):
+    """A fork copies only the calling thread: a lock that another thread holds (a progress bar
+    writing to stderr) would stay locked in the worker, so such a process spawns them."""
+    monkeypatch.setattr(sys, "platform", "linux")
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        assert worker_context().get_start_method() == "spawn"
+    finally:
+        release.set()
+        other.join()
+    monkeypatch.setattr(threading, "active_count", lambda: 1)  # pytest's own threads aside
+    assert worker_context().get_start_method() == "fork"
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert worker_context().get_start_method() == "spawn"
 
 
 def test_worker_payload_file_loads_back_and_is_removed_even_after_an_error():
