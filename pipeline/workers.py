@@ -35,10 +35,13 @@ def worker_context() -> BaseContext:
     again (2.4 s). Fork copies only the calling thread, so a lock that another thread holds
     at that moment (a progress bar writing to stderr, a pool's feeder) would stay locked in
     the child: fork is used on Linux while this process runs no other Python thread, spawn
-    otherwise, and on other systems (macOS's system libraries are not fork-safe). Either
-    way the workers' results are the same.
+    otherwise, and on other systems (macOS's system libraries are not fork-safe). The
+    threads left are numpy's and scipy's OpenBLAS pools, which prepare themselves for a fork;
+    Python 3.12 and later warn on any fork of a process with threads, so there the workers
+    are spawned too. Either way their results are the same.
     """
-    if sys.platform.startswith("linux") and threading.active_count() == 1:
+    if (sys.platform.startswith("linux") and sys.version_info < (3, 12)
+            and threading.active_count() == 1):
         return multiprocessing.get_context("fork")
     return multiprocessing.get_context("spawn")
 

@@ -82,7 +82,11 @@ def test_workers_are_forked_only_from_a_linux_process_without_other_threads(monk
         release.set()
         other.join()
     monkeypatch.setattr(threading, "active_count", lambda: 1)  # pytest's own threads aside
+    monkeypatch.setattr(sys, "version_info", (3, 11, 7))
     assert worker_context().get_start_method() == "fork"
+    monkeypatch.setattr(sys, "version_info", (3, 12, 0))  # warns on a fork beside BLAS threads
+    assert worker_context().get_start_method() == "spawn"
+    monkeypatch.setattr(sys, "version_info", (3, 11, 7))
     monkeypatch.setattr(sys, "platform", "darwin")
     assert worker_context().get_start_method() == "spawn"
 
