@@ -43,6 +43,12 @@ def rate(fn, points: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def prepare_times(root: Path) -> list[list[object]]:
+    """Per bundled object: name, faces, CoACD parts, CoACD s, the rest s, total s, grid shape."""
+    # An untimed prepare first: otherwise the first object's "rest" carries the compiled
+    # kernels' compile (a fresh clone's numba cache is empty: bottle 5.5 instead of 2.1 s)
+    # or their load from the cache.
+    smallest = min(bundled_objects(), key=lambda name: bundled_mesh(name).stat().st_size)
+    prepare_object(bundled_mesh(smallest), smallest, root / "warm_up", PrepareParams())
     rows = []
     for name in bundled_objects():
         start = time.perf_counter()
