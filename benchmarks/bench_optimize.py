@@ -181,6 +181,11 @@ def main() -> None:
                         for intent in FULL_SIZE_INTENTS}
         contact_map = contact_maps["use"]
 
+        # Untimed, so that the first row does not carry the compiled kernels' compile (a
+        # fresh clone's or a new CPU's numba cache is empty: 24 grasps took 15.8 instead of
+        # 0.8 s) or their load from the cache; the fresh-process rows below measure both.
+        optimize_grasps(obj, contact_map, D.subset(np.arange(1)), hand, tmp / "opt_warm_up", params, seed=0,
+                        workers=1)
         rows = []
         runs = {}
         for workers in (1, 2):
