@@ -3,8 +3,8 @@
 Two layers, chosen by measurement (``benchmarks/bench_prepare.py``):
 
 * :class:`MeshDistance` is exact. Compiled (numba), a bounding-volume hierarchy over the
-  triangles finds the nearest triangle of the whole mesh by branch and bound (2.3-7.1x the
-  KD-tree candidates below on the optimizer's 45-point calls, 11-17x on points spread
+  triangles finds the nearest triangle of the whole mesh by branch and bound (2.6-6.7x the
+  KD-tree candidates below on the optimizer's 45-point calls, 10-22x on points spread
   around the object: bench_prepare.md). Without numba, candidate triangles come from a
   KD-tree over dense surface samples (the centroid and a point near each corner of every
   triangle of the surface split to edges of at most 5 mm, each naming the mesh triangle it
