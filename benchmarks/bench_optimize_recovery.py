@@ -20,7 +20,9 @@ above ten times L at the demonstration) or another optimum (L as low as the
 demonstration's, elsewhere). A last table repeats the issue-size starts of the 5 mm band,
 drive-out variant on other demonstrations: the 50 grasps of D whose demo maps attract the most links
 (``pipeline.recovery.contact_rich_demos``), to see whether more contact pins the pose down.
-Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
+The issue's protocol is also run on every bundled object (``BUNDLED_OBJECTS``: the trials
+of each hand shared out over them, the best variant on the mug, with the equivalent-pose
+probe on their demonstrations). Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
 drawn around the start, the result of least L kept), and a probe for poses the map cannot
 tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
 while the map's terms stay as low as at the demonstration).
@@ -102,6 +104,14 @@ optimized, and the result of lowest L within the bound is kept (the optimizer's 
 multi-start). The reach is the distance within which an attractive point pulls its
 nearest part (the paper's 2 cm; 5 cm is the authors' Allegro value, which the Allegro
 card sets in any case)."""
+BUNDLED_OBJECTS = tuple(sorted(folder.name for folder in (ROOT / "objects").iterdir()
+                               if (folder / "mesh.obj").is_file()))
+BUNDLED_VARIANT = "map of 8192 points, drive-out, 16 palm restarts"
+"""The issue asks for its rate "on bundled objects": per hand, its TRIALS trials are shared
+out over every bundled object (the first objects in name order get one more where they
+do not divide evenly), each object's demonstrations its own D's thumb-nearest grasps,
+optimized with the best variant on the mug (the first restart row)."""
+BUNDLED_KIND = "issue-size, bundled objects"
 EQUIVALENCE_POINTS = (8192, 32768)
 EQUIVALENCE_OFFSETS_M = (0.002, 0.004, 0.006, 0.008, 0.010)
 EQUIVALENCE_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3)])
@@ -130,6 +140,21 @@ BOUND_MM = 2.0
 """The stage's penetration bound (OptimizeParams.max_penetration_m), millimetres."""
 
 _CACHE: dict = {}
+
+
+def _prepared(prepare_dir: str):
+    """The prepared object of ``prepare_dir``, loaded once per worker."""
+    from pipeline.objects import PreparedObject
+
+    key = ("object", prepare_dir)
+    if key not in _CACHE:
+        _CACHE[key] = PreparedObject.load(Path(prepare_dir))
+    return _CACHE[key]
+
+
+def _shares(total: int, parts: int) -> list[int]:
+    """``total`` split into ``parts`` counts differing by at most one, larger first."""
+    return [total // parts + (i < total % parts) for i in range(parts)]
 
 
 def _band_name(width_m: float) -> str:
@@ -170,7 +195,6 @@ def equivalence(task: tuple) -> tuple[float, list[tuple[float, float, int, int]]
     at the demonstration, per direction of ``EQUIVALENCE_DIRECTIONS`` where the walk found
     a pose (palm mm, angle deg, labels differing, attractive points))."""
     from pipeline.hands import load_hand
-    from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
     from pipeline.params import ContactParams, OptimizeParams
     from pipeline.recovery import demo_contact_map, equivalent_pose, strict_demo_params
@@ -178,11 +202,11 @@ def equivalence(task: tuple) -> tuple[float, list[tuple[float, float, int, int]]
 
     hand_name, prepare_dir, demo, points = task
     contact_params = dataclasses.replace(ContactParams(), n_points=points)
-    key = (hand_name, "equivalence", points)
+    key = (hand_name, prepare_dir, "equivalence", points)
     if key not in _CACHE:
         hand = load_hand(hand_name)
         params = strict_demo_params(contact_params, dataclasses.replace(OptimizeParams(), **_caps(points)))
-        _CACHE[key] = (hand, PreparedObject.load(Path(prepare_dir)), params, HandGeometry.from_hand(hand, params))
+        _CACHE[key] = (hand, _prepared(prepare_dir), params, HandGeometry.from_hand(hand, params))
     hand, obj, params, geometry = _CACHE[key]
     demo_map = demo_contact_map(obj, hand, demo, contact_params)
     contact = ContactPoints.select(demo_map, params, 0)
@@ -211,7 +235,6 @@ def trial(task: tuple) -> TrialResult | None:
     or None where the demonstration touches the object nowhere within the variant's band."""
     from pipeline.errors import ContactMapError
     from pipeline.hands import load_hand
-    from pipeline.objects import PreparedObject
     from pipeline.optimize import GraspOptimizer
     from pipeline.params import OptimizeParams
     from pipeline.recovery import (
@@ -224,12 +247,12 @@ def trial(task: tuple) -> TrialResult | None:
 
     hand_name, prepare_dir, demo, start, variant, hops = task
     overrides, contact_params = _variant(variant)
-    if (hand_name, variant) not in _CACHE:
+    key = (hand_name, prepare_dir, variant)
+    if key not in _CACHE:
         hand = load_hand(hand_name)
         params = dataclasses.replace(OptimizeParams(), **overrides)
-        _CACHE[hand_name, variant] = (hand, PreparedObject.load(Path(prepare_dir)), params,
-                                      HandGeometry.from_hand(hand, params))
-    hand, obj, params, geometry = _CACHE[hand_name, variant]
+        _CACHE[key] = (hand, _prepared(prepare_dir), params, HandGeometry.from_hand(hand, params))
+    hand, obj, params, geometry = _CACHE[key]
     try:
         contact_map = demo_contact_map(obj, hand, demo, contact_params)
     except ContactMapError:
@@ -241,6 +264,22 @@ def trial(task: tuple) -> TrialResult | None:
     kick = DENSITY_ROWS[variant][2] if variant in DENSITY_ROWS else HOP_KICK
     return run_trial(optimizer, hand, demo, start, hops=hops, kick=kick, rng=np.random.default_rng(1),
                      touched=touched)
+
+
+def _equivalence_columns(found: list) -> list:
+    """The equivalent-pose table's columns after hand and map points, from the probe's
+    answers (:func:`equivalence`) of one set of demonstrations."""
+    off = [max((p for p in poses if p[0] >= CRITERION.palm_mm or p[1] >= CRITERION.angle_deg),
+               key=lambda p: max(p[0] / CRITERION.palm_mm, p[1] / CRITERION.angle_deg), default=None)
+           for _, poses in found]
+    witnesses = [w for w in off if w is not None]
+    if not witnesses:
+        return [len(found), sum(l_grasp > EQUIVALENCE_BOUND for l_grasp, _ in found), "0 %", "-", "-", "-", "-"]
+    labels = [w[2] for w in witnesses]
+    return [len(found), sum(l_grasp > EQUIVALENCE_BOUND for l_grasp, _ in found),
+            f"{100 * len(witnesses) / len(found):.0f} %",
+            float(np.median([w[0] for w in witnesses])), float(np.median([w[1] for w in witnesses])),
+            f"{np.median(labels):.0f} ({min(labels)}-{max(labels)})", f"{np.median([w[3] for w in witnesses]):.0f}"]
 
 
 def _band_sweep_verdict(band_rows: list[list]) -> str:
@@ -283,9 +322,9 @@ def main() -> None:
         prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
         obj = PreparedObject.load(tmp / "prepare")
         tasks, kinds, links, probes = [], [], {}, []
+        sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_approach_points=16)
         for hand_name in HANDS:
             hand = load_hand(hand_name)
-            sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_approach_points=16)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
             qpos = grasp_qpos(hand, D)
             demos = thumb_touching_demos(obj, hand, qpos, TRIALS)
@@ -315,10 +354,29 @@ def main() -> None:
                             kinds.append((hand_name, "restarts", name))
             for points in EQUIVALENCE_POINTS:
                 probes.extend((hand_name, str(tmp / "prepare"), demo, points) for demo in demos)
+        bundled_objects, bundled_probes, probe_objects = [None] * len(tasks), [], []
+        rngs = {hand_name: np.random.default_rng(0) for hand_name in HANDS}
+        for name, count in zip(BUNDLED_OBJECTS, _shares(TRIALS, len(BUNDLED_OBJECTS))):
+            if count == 0:
+                continue
+            prepare_dir = tmp / "bundled" / name / "prepare"
+            prepare_object(ROOT / "objects" / name / "mesh.obj", name, prepare_dir, PrepareParams())
+            bundled = PreparedObject.load(prepare_dir)
+            for hand_name in HANDS:
+                hand = load_hand(hand_name)
+                D = sample_grasps(bundled, hand, tmp / "bundled" / name / hand_name, sample_params, seed=0)
+                for demo in thumb_touching_demos(bundled, hand, grasp_qpos(hand, D), count):
+                    start = perturb(hand, demo, rngs[hand_name], ISSUE)
+                    tasks.append((hand_name, str(prepare_dir), demo, start, BUNDLED_VARIANT, 0))
+                    kinds.append((hand_name, BUNDLED_KIND, BUNDLED_VARIANT))
+                    bundled_objects.append(name)
+                    bundled_probes.append((hand_name, str(prepare_dir), demo, EQUIVALENCE_POINTS[0]))
+                    probe_objects.append(name)
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
             probed = list(pool.map(equivalence, probes, chunksize=2))
+            bundled_probed = list(pool.map(equivalence, bundled_probes, chunksize=2))
 
     def row(hand_name: str, variant: str, kind: str, label: str) -> list:
         mapped = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant)]
@@ -350,21 +408,22 @@ def main() -> None:
         restart_rows.append(row(hand_name, name, "restarts", ISSUE_KIND)
                             + [f"{100 * np.mean([res.any_start_met(CRITERION) for res in r]):.0f} %",
                                float(np.median(seconds))])
-    equivalence_rows = []
-    for hand_name, points in itertools.product(HANDS, EQUIVALENCE_POINTS):
-        found = [f for f, task in zip(probed, probes) if task[0] == hand_name and task[3] == points]
-        off = [max((p for p in poses if p[0] >= CRITERION.palm_mm or p[1] >= CRITERION.angle_deg),
-                   key=lambda p: max(p[0] / CRITERION.palm_mm, p[1] / CRITERION.angle_deg), default=None)
-               for _, poses in found]
-        witnesses = [w for w in off if w is not None]
-        equivalence_rows.append([
-            hand_name, points, len(found), sum(l_grasp > EQUIVALENCE_BOUND for l_grasp, _ in found),
-            f"{100 * len(witnesses) / len(found):.0f} %",
-            float(np.median([w[0] for w in witnesses])) if witnesses else "-",
-            float(np.median([w[1] for w in witnesses])) if witnesses else "-",
-            (f"{np.median([w[2] for w in witnesses]):.0f} ({min(w[2] for w in witnesses)}-{max(w[2] for w in witnesses)})"
-             if witnesses else "-"),
-            f"{np.median([w[3] for w in witnesses]):.0f}" if witnesses else "-"])
+    equivalence_rows = [
+        [hand_name, points, *_equivalence_columns(
+            [f for f, task in zip(probed, probes) if task[0] == hand_name and task[3] == points])]
+        for hand_name, points in itertools.product(HANDS, EQUIVALENCE_POINTS)]
+    bundled_rows, bundled_object_rows = [], []
+    for hand_name in HANDS:
+        found = [f for f, task in zip(bundled_probed, bundled_probes) if task[0] == hand_name]
+        off = _equivalence_columns(found)[2]
+        bundled_rows.append(row(hand_name, BUNDLED_VARIANT, BUNDLED_KIND, BUNDLED_KIND) + [off])
+        per_object = []
+        for name in BUNDLED_OBJECTS:
+            r = [res for res, k, o in zip(results, kinds, bundled_objects)
+                 if k == (hand_name, BUNDLED_KIND, BUNDLED_VARIANT) and o == name]
+            recovered = sum(res is not None and res.outcome(CRITERION) == "recovered" for res in r)
+            per_object.append(f"{recovered} / {len(r)}")
+        bundled_object_rows.append([hand_name, *per_object])
     touched_rows = []
     for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
         r = [res for res, k in zip(results, kinds) if k == (hand_name, kind, variant) and res]
@@ -404,6 +463,23 @@ enters the search). Total {time.perf_counter() - started:.0f} s with {WORKERS} w
 {CRITERION.angle_deg:g} deg), *joints within* those whose joint RMS alone does: a success needs both.
 
 {markdown_table(header, rows)}
+
+## All bundled objects, issue-size starts
+
+The issue asks for the rate over 50 trials per hand "on bundled objects": here the
+{TRIALS} trials of each hand are shared out over the {len(BUNDLED_OBJECTS)} bundled objects
+({", ".join(f"{name} {count}" for name, count in zip(BUNDLED_OBJECTS, _shares(TRIALS, len(BUNDLED_OBJECTS))))}),
+the demonstrations of each object the thumb-nearest grasps of its own D (sampled as
+above), the starts drawn with the issue's perturbation, the optimizer the best on the mug
+(the "{BUNDLED_VARIANT}" row of the restart table below: an 8192-point demo map, 5 mm band,
+drive-out, 16 palm restarts). *Off the criterion* is the equivalent-pose probe's column
+(see its section below) on these demonstrations, 8192-point maps.
+
+{markdown_table(header + ["off the criterion"], bundled_rows)}
+
+Recovered per object (of the trials on it):
+
+{markdown_table(["hand", *BUNDLED_OBJECTS], bundled_object_rows)}
 
 ## Contact band width, issue-size starts
 
