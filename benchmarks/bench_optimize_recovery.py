@@ -354,7 +354,7 @@ def main() -> None:
                             kinds.append((hand_name, "restarts", name))
             for points in EQUIVALENCE_POINTS:
                 probes.extend((hand_name, str(tmp / "prepare"), demo, points) for demo in demos)
-        bundled_objects, bundled_probes, probe_objects = [None] * len(tasks), [], []
+        bundled_objects, bundled_probes = [None] * len(tasks), []
         rngs = {hand_name: np.random.default_rng(0) for hand_name in HANDS}
         for name, count in zip(BUNDLED_OBJECTS, _shares(TRIALS, len(BUNDLED_OBJECTS))):
             if count == 0:
@@ -371,7 +371,6 @@ def main() -> None:
                     kinds.append((hand_name, BUNDLED_KIND, BUNDLED_VARIANT))
                     bundled_objects.append(name)
                     bundled_probes.append((hand_name, str(prepare_dir), demo, EQUIVALENCE_POINTS[0]))
-                    probe_objects.append(name)
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(WORKERS, mp_context=context) as pool:
             results = list(pool.map(trial, tasks, chunksize=4))
