@@ -321,12 +321,12 @@ def main() -> None:
         tmp = Path(tmp)
         prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
         obj = PreparedObject.load(tmp / "prepare")
-        tasks, kinds, links, probes = [], [], {}, []
+        tasks, kinds, links, probes, mug_qpos = [], [], {}, [], {}
         sample_params = dataclasses.replace(SampleParams(), n_approach_points=16, min_grasps=1, max_approach_points=16)
         for hand_name in HANDS:
             hand = load_hand(hand_name)
             D = sample_grasps(obj, hand, tmp / hand_name, sample_params, seed=0)
-            qpos = grasp_qpos(hand, D)
+            qpos = mug_qpos[hand_name] = grasp_qpos(hand, D)
             demos = thumb_touching_demos(obj, hand, qpos, TRIALS)
             rich, rich_links = contact_rich_demos(obj, hand, qpos, TRIALS)
             links[hand_name] = (links_touching(obj, hand, demos), rich_links)
@@ -359,13 +359,17 @@ def main() -> None:
         for name, count in zip(BUNDLED_OBJECTS, _shares(TRIALS, len(BUNDLED_OBJECTS))):
             if count == 0:
                 continue
-            prepare_dir = tmp / "bundled" / name / "prepare"
-            prepare_object(ROOT / "objects" / name / "mesh.obj", name, prepare_dir, PrepareParams())
-            bundled = PreparedObject.load(prepare_dir)
+            if name == OBJECT:  # prepared and sampled above
+                prepare_dir, bundled = tmp / "prepare", obj
+            else:
+                prepare_dir = tmp / "bundled" / name / "prepare"
+                prepare_object(ROOT / "objects" / name / "mesh.obj", name, prepare_dir, PrepareParams())
+                bundled = PreparedObject.load(prepare_dir)
             for hand_name in HANDS:
                 hand = load_hand(hand_name)
-                D = sample_grasps(bundled, hand, tmp / "bundled" / name / hand_name, sample_params, seed=0)
-                for demo in thumb_touching_demos(bundled, hand, grasp_qpos(hand, D), count):
+                qpos = (mug_qpos[hand_name] if name == OBJECT else grasp_qpos(
+                    hand, sample_grasps(bundled, hand, tmp / "bundled" / name / hand_name, sample_params, seed=0)))
+                for demo in thumb_touching_demos(bundled, hand, qpos, count):
                     start = perturb(hand, demo, rngs[hand_name], ISSUE)
                     tasks.append((hand_name, str(prepare_dir), demo, start, BUNDLED_VARIANT, 0))
                     kinds.append((hand_name, BUNDLED_KIND, BUNDLED_VARIANT))
