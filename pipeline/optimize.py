@@ -28,7 +28,9 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   QP solves of both phases.
 - With ``restarts`` > 0 the grasp is also optimized from that many palm poses drawn
   around its start (seeded by the start itself), and the result of least L within the
-  penetration bound is returned; ``iterations`` counts the QP solves of all starts.
+  penetration bound is returned (or, with ``restart_choice = "labels"``, the one whose
+  contact disagrees least with the map's labels); ``iterations`` counts the QP solves
+  of all starts.
 
 Couplings (Barrett) are hard equality rows of the QP rather than a reduced DOF space:
 the tasks keep one Jacobian layout (MuJoCo's nv columns) for every hand, the coupled
@@ -56,7 +58,8 @@ import mink
 import mujoco
 import numpy as np
 
-from pipeline.errors import InputError, StageError
+from pipeline.errors import InputError, StageError, UnknownNameError
+from pipeline.geometry import nearest_part
 from pipeline.grasps import GraspSet
 from pipeline.io import write_json
 from pipeline.params.optimize import OptimizeParams
@@ -81,6 +84,8 @@ log = logging.getLogger("contactgrasp.optimize")
 
 GRASPS_FILE = "grasps.npz"
 SUMMARY_FILE = "optimize.json"
+RESTART_CHOICES = ("residual", "labels")
+"""The values of ``OptimizeParams.restart_choice``."""
 
 
 @dataclasses.dataclass
@@ -118,6 +123,9 @@ class GraspOptimizer:
 
     def __init__(self, hand: HandGeometry, contact: ContactPoints, object_sdf: Any,
                  params: OptimizeParams):
+        if params.restart_choice not in RESTART_CHOICES:
+            raise UnknownNameError("restart choice", params.restart_choice, RESTART_CHOICES,
+                                   where="[optimize] restart_choice")
         model = hand.model
         self.hand = hand
         self.params = params
@@ -251,16 +259,30 @@ class GraspOptimizer:
         return results
 
     def best_of(self, results: list[GraspResult]) -> GraspResult:
-        """The result of least L among those within ``max_penetration_m`` (among all if
-        none is), with ``iterations`` the QP solves of all of them and the first one's
-        initial L_grasp (the given start's)."""
-        bound_mm = 1e3 * self.params.max_penetration_m
-        within = [r for r in results if r.penetration_mm <= bound_mm] or results
-        best = min(within, key=lambda r: r.residual)
+        """The result that ``restart_choice`` picks among those within
+        ``max_penetration_m`` (among all if none is): least L, or fewest
+        :meth:`label_disagreements` then least L; with ``iterations`` the QP solves of all
+        of them and the first one's initial L_grasp (the given start's)."""
+        choice = self.params.restart_choice
+        labels = ([self.label_disagreements(r.qpos) for r in results] if choice == "labels" and len(results) > 1
+                  else [0] * len(results))
+        best = results[restart_pick([r.residual for r in results], [r.penetration_mm for r in results], labels,
+                                    choice, 1e3 * self.params.max_penetration_m)]
         if len(results) == 1:
             return best
         return dataclasses.replace(best, iterations=sum(r.iterations for r in results),
                                    l_grasp_initial=results[0].l_grasp_initial)
+
+    def label_disagreements(self, qpos: np.ndarray) -> int:
+        """Contact points whose label differs from the one the grasp ``qpos`` (nq,) gives
+        them as a demonstration: attractive points with no hand part within
+        ``label_contact_distance_m``, repulsive points with one (the demo source's rule
+        over the points in use)."""
+        self.configuration.update(np.asarray(qpos, dtype=float))
+        hand, contact = self.hand, self.contact_task.contact
+        dist = nearest_part(hand.model, self.configuration.data, hand.geom_ids, contact.points)[0]
+        touched = dist <= self.params.label_contact_distance_m
+        return int(np.count_nonzero(touched != contact.attractive))
 
     def _descend(self, qpos: np.ndarray) -> GraspResult:
         """Levenberg-Marquardt from ``qpos`` (nq,), after the drive-out phase if ``qpos``
@@ -349,6 +371,18 @@ class GraspOptimizer:
 
 # --------------------------------------------------------------------------------------
 # Grasp sets <-> configurations
+
+
+def restart_pick(residuals: list[float], depths_mm: list[float], disagreements: list[int], choice: str,
+                 bound_mm: float) -> int:
+    """Index of the result that ``choice`` (``OptimizeParams.restart_choice``) keeps among
+    results with these L, penetration depths (mm) and label disagreements: among those
+    within ``bound_mm`` (all if none is), least L (``"residual"``) or fewest disagreements
+    then least L (``"labels"``)."""
+    within = [i for i, depth in enumerate(depths_mm) if depth <= bound_mm] or list(range(len(residuals)))
+    if choice == "labels":
+        return min(within, key=lambda i: (disagreements[i], residuals[i]))
+    return min(within, key=lambda i: residuals[i])
 
 
 def grasp_qpos(hand: Any, grasps: GraspSet) -> np.ndarray:

@@ -31,7 +31,7 @@ import numpy as np
 from pipeline.contact import build_contact_map, sample_surface
 from pipeline.geometry import nearest_part, update_kinematics
 from pipeline.grasps import pose_distance, write_grasp_json
-from pipeline.optimize import perturb_palm
+from pipeline.optimize import perturb_palm, restart_pick
 from pipeline.params import ContactParams, OptimizeParams
 from pipeline.tasks import PalmPositionTask
 
@@ -90,7 +90,10 @@ class TrialResult:
             asked for or none.
         start_errors: (palm mm, angle deg, joint RMS rad) of the result of every start
             the optimizer's restarts optimized (the given start first); empty without
-            restarts. The result above is the one of lowest L among them.
+            restarts. The result above is the one ``OptimizeParams.restart_choice`` kept.
+        start_scores: (L, penetration mm, label disagreements) of the same results, so
+            that either restart choice can be scored on the same trial
+            (:meth:`chosen_met`).
     """
 
     palm_mm: float
@@ -106,6 +109,14 @@ class TrialResult:
     touched_joints: int = 0
     touched_joint_rms_rad: float = float("nan")
     start_errors: tuple[tuple[float, float, float], ...] = ()
+    start_scores: tuple[tuple[float, float, int], ...] = ()
+
+    def chosen_met(self, choice: str, criterion: RecoveryCriterion, bound_mm: float) -> bool:
+        """True if the start result that ``choice`` (``OptimizeParams.restart_choice``)
+        keeps, with the penetration bound ``bound_mm``, meets ``criterion``."""
+        residuals, depths, labels = zip(*self.start_scores)
+        return criterion.met(*self.start_errors[restart_pick(list(residuals), list(depths), list(labels), choice,
+                                                              bound_mm)])
 
     def any_start_met(self, criterion: RecoveryCriterion) -> bool:
         """True if the result of one of the optimizer's starts meets ``criterion``, whichever
@@ -319,9 +330,9 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     """Optimizes from ``start`` with ``optimizer`` (a ``GraspOptimizer`` built on the
     demonstration's contact map) and compares the result with ``demo`` (both (nq,)).
 
-    With the optimizer's ``OptimizeParams.restarts`` > 0 its result is the one of least L
-    among its starts' (the given one and the palm poses drawn around it);
-    ``TrialResult.start_errors`` holds every start's result.
+    With the optimizer's ``OptimizeParams.restarts`` > 0 its result is the one its
+    ``restart_choice`` keeps among its starts' (the given one and the palm poses drawn
+    around it); ``TrialResult.start_errors`` and ``start_scores`` hold every start's result.
 
     With ``hops`` > 0 the search goes on by basin hopping: the best grasp so far is kicked
     by ``kick`` (drawn with ``rng``) and optimized again, ``hops`` times, keeping a result
@@ -338,21 +349,24 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
     started = time.process_time()
     results = optimizer.optimize_starts(start)
     result = optimizer.best_of(results)
-    start_errors = [pose_error(hand, r.qpos, demo) for r in results] if len(results) > 1 else []
     rng = rng if rng is not None else np.random.default_rng(0)
     for _ in range(hops):
         hop = optimizer.optimize(perturb(hand, result.qpos, rng, kick))
         if hop.residual < result.residual and hop.penetration_mm <= 1e3 * optimizer.params.max_penetration_m:
             result = hop
+    cpu_seconds = time.process_time() - started
+    start_errors = [pose_error(hand, r.qpos, demo) for r in results] if len(results) > 1 else []
+    start_scores = ([(r.residual, r.penetration_mm, optimizer.label_disagreements(r.qpos)) for r in results]
+                    if len(results) > 1 else [])
     moved = pose_error(hand, result.qpos, optimizer.clip_to_limits(start))
     return TrialResult(*pose_error(hand, result.qpos, demo), residual=float(result.residual),
                        demo_residual=float(demo_residual), iterations=int(result.iterations),
                        start_moved=bool(moved[0] > 1.0 or moved[1] > 1.0 or moved[2] > 0.01),
                        start_depth_mm=float(start_depth_mm), penetration_mm=float(result.penetration_mm),
-                       cpu_seconds=time.process_time() - started,
+                       cpu_seconds=cpu_seconds,
                        touched_joints=0 if touched is None else int(np.count_nonzero(touched)),
                        touched_joint_rms_rad=_masked_joint_rms(hand, result.qpos, demo, touched),
-                       start_errors=tuple(start_errors))
+                       start_errors=tuple(start_errors), start_scores=tuple(start_scores))
 
 
 def _masked_joint_rms(hand: Any, found: np.ndarray, truth: np.ndarray, mask: np.ndarray | None) -> float:

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from test_tasks import finite_difference, hand_near_sphere, sphere_contact_map
 
+from pipeline.errors import UnknownNameError
 from pipeline.hands import load_hand
 from pipeline.objects import PreparedObject, prepare_object
-from pipeline.optimize import GraspOptimizer, grasp_qpos
+from pipeline.optimize import GraspOptimizer, GraspResult, grasp_qpos
 from pipeline.params import OptimizeParams, PrepareParams, SampleParams
 from pipeline.recovery import (
     Perturbation,
@@ -246,6 +247,58 @@ def test_restarts_keep_the_lowest_residual_of_their_starts(mug, barrett_demos):
         if plain.penetration_mm <= 2.0:
             assert multi.penetration_mm <= 2.0 and multi.residual <= plain.residual
         assert multi.any_start_met(RecoveryCriterion()) >= RecoveryCriterion().met(*plain_errors)
+        # Either choice scored from the trial's records is the one the optimizer makes.
+        assert len(multi.start_scores) == 5 and multi.start_scores[0][0] == plain.residual
+        labelled = run_trial(GraspOptimizer(geometry, contact, mug.sdf,
+                                            dataclasses.replace(restarting, restart_choice="labels")),
+                             hand, demo, start)
+        assert labelled.start_scores == multi.start_scores and labelled.start_errors == multi.start_errors
+        for choice, trial in (("residual", multi), ("labels", labelled)):
+            kept = (trial.palm_mm, trial.angle_deg, trial.joint_rms_rad)
+            assert kept in trial.start_errors
+            for criterion in (RecoveryCriterion(), RecoveryCriterion(kept[0] + 1e-6, kept[1] + 1e-6, kept[2] + 1e-9)):
+                assert multi.chosen_met(choice, criterion, 2.0) == criterion.met(*kept)
+
+
+def test_label_disagreements_follow_the_demo_sources_rule(mug, barrett_demos):
+    """The optimizer's label count is the demo source's own rule: none at the
+    demonstration, and at another pose exactly the points whose label that pose's own
+    ``contact --demo`` map gives differently (every point in use, no subsampling)."""
+    hand, demos = barrett_demos
+    params = dataclasses.replace(BAND, max_attractive_points=10**6, max_repulsive_points=10**6)
+    demo_map = demo_contact_map(mug, hand, demos[0])
+    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), ContactPoints.select(demo_map, params, 0),
+                               mug.sdf, params)
+    assert optimizer.label_disagreements(demos[0]) == 0
+    moved = perturb(hand, demos[0], np.random.default_rng(5), Perturbation().scaled(0.25, 0.25, 0.0))
+    own_map = demo_contact_map(mug, hand, moved)
+    differing = int(np.count_nonzero(own_map.labels != demo_map.labels))
+    assert differing > 0 and optimizer.label_disagreements(moved) == differing
+
+
+def test_label_choice_keeps_the_result_that_reproduces_the_map(mug, barrett_demos):
+    """Among results within the penetration bound, ``restart_choice = "labels"`` keeps the
+    one of fewest label disagreements even where another has a lower L, "residual" the
+    lower L; a result deeper than the bound is passed over by both; an unknown choice is
+    refused with the choices listed."""
+    hand, demos = barrett_demos
+    contact = ContactPoints.select(demo_contact_map(mug, hand, demos[0]), BAND, 0)
+    geometry = HandGeometry.from_hand(hand, BAND)
+    moved = perturb(hand, demos[0], np.random.default_rng(5), Perturbation().scaled(0.25, 0.25, 0.0))
+
+    def result(qpos, residual, depth_mm):
+        return GraspResult(qpos=qpos, residual=residual, l_grasp=residual, l_grasp_initial=1.0, iterations=3,
+                           penetration_mm=depth_mm, converged=True)
+
+    results = [result(moved, 0.01, 0.5), result(demos[0], 0.02, 0.5), result(moved, 0.001, 2.5)]
+    by_labels = GraspOptimizer(geometry, contact, mug.sdf, dataclasses.replace(BAND, restart_choice="labels"))
+    by_residual = GraspOptimizer(geometry, contact, mug.sdf, BAND)
+    assert by_labels.label_disagreements(moved) > 0
+    kept = by_labels.best_of(results)
+    assert np.array_equal(kept.qpos, demos[0]) and kept.iterations == 9
+    assert by_residual.best_of(results).residual == 0.01
+    with pytest.raises(UnknownNameError, match="restart choice 'contact'.*available: labels, residual"):
+        GraspOptimizer(geometry, contact, mug.sdf, dataclasses.replace(BAND, restart_choice="contact"))
 
 
 def test_restart_starts_move_the_palm_alone_and_depend_on_the_start_only(mug, barrett_demos):

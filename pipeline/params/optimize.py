@@ -121,6 +121,20 @@ class OptimizeParams:
     optimization, so D is refined with 0, the paper's single descent. The draws are
     seeded by the start's own qpos: a grasp's result does not depend on the process or
     the order it runs in."""
+    restart_choice: str = "residual"
+    """Which of the starts' results ``restarts`` keeps, among those within
+    ``max_penetration_m`` (all if none is): ``"residual"``, the one of least L; or
+    ``"labels"``, the one whose contact reproduces the map best: fewest contact points whose
+    label differs from the one the grasp would give them as a demonstration (attractive
+    where a hand part lies within ``label_contact_distance_m``), ties by least L. L keeps
+    repulsive points only where a part lies directly above them (``tau_n``), the labels
+    count every one a part comes near; on the recovery benchmark's bundled objects with 48
+    restarts the label choice recovered 46 / 36 / 30 of 50 demonstrations (barrett /
+    allegro / human20) against least L's 43 / 28 / 31."""
+    label_contact_distance_m: float = 0.005
+    """A contact point counts as touched by the grasp when a hand part lies within this
+    distance of it (``restart_choice = "labels"``); the demo source's own definition
+    (``ContactParams.demo_distance_m``), metres."""
     restart_translation_m: float = 0.02
     """A restart's palm shift, uniform in [0, this] along a uniformly random direction,
     metres (the recovery protocol's start error)."""
