@@ -23,7 +23,8 @@ drive-out variant on other demonstrations: the 50 grasps of D whose demo maps at
 The issue's protocol is also run on every bundled object (``BUNDLED_OBJECTS``: the trials
 of each hand shared out over them, the best variant on the mug, with the equivalent-pose
 probe on their demonstrations). Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
-drawn around the start, the result of least L kept), and a probe for poses the map cannot
+drawn around the start, the result of least L kept, or the one whose contact disagrees
+least with the map's labels), and a probe for poses the map cannot
 tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
 while the map's terms stay as low as at the demonstration).
 Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
@@ -106,11 +107,13 @@ nearest part (the paper's 2 cm; 5 cm is the authors' Allegro value, which the Al
 card sets in any case)."""
 BUNDLED_OBJECTS = tuple(sorted(folder.name for folder in (ROOT / "objects").iterdir()
                                if (folder / "mesh.obj").is_file()))
-BUNDLED_VARIANT = "map of 8192 points, drive-out, 16 palm restarts"
+BUNDLED_VARIANT = "map of 8192 points, drive-out, reach 5 cm, 48 palm restarts"
 """The issue asks for its rate "on bundled objects": per hand, its TRIALS trials are shared
 out over every bundled object (the first objects in name order get one more where they
 do not divide evenly), each object's demonstrations its own D's thumb-nearest grasps,
-optimized with the best variant on the mug (the first restart row)."""
+optimized with the widest search of the restart rows (the last one), its results kept by
+either restart choice (``OptimizeParams.restart_choice``: least L, or fewest label
+disagreements, both scored on the same runs)."""
 BUNDLED_KIND = "issue-size, bundled objects"
 EQUIVALENCE_POINTS = (8192, 32768)
 EQUIVALENCE_OFFSETS_M = (0.002, 0.004, 0.006, 0.008, 0.010)
@@ -266,6 +269,14 @@ def trial(task: tuple) -> TrialResult | None:
                      touched=touched)
 
 
+def _choice_columns(results: list[TrialResult], trials: int) -> list[str]:
+    """The restart tables' "label choice" and "any start within" rates of ``results`` (the
+    trials with a map) over ``trials`` trials."""
+    labels = sum(res.chosen_met("labels", CRITERION, BOUND_MM) for res in results)
+    within = sum(res.any_start_met(CRITERION) for res in results)
+    return [f"{100 * labels / trials:.0f} %", f"{100 * within / trials:.0f} %"]
+
+
 def _equivalence_columns(found: list) -> list:
     """The equivalent-pose table's columns after hand and map points, from the probe's
     answers (:func:`equivalence`) of one set of demonstrations."""
@@ -406,11 +417,10 @@ def main() -> None:
         density_rows.append(row(hand_name, name, "density", ISSUE_KIND) + [float(np.median(seconds))])
     restart_rows = []
     for hand_name, name in itertools.product(HANDS, RESTART_ROWS):
-        r = [res for res, k in zip(results, kinds) if k == (hand_name, "restarts", name) and res]
-        seconds = [res.cpu_seconds for res in r]
-        restart_rows.append(row(hand_name, name, "restarts", ISSUE_KIND)
-                            + [f"{100 * np.mean([res.any_start_met(CRITERION) for res in r]):.0f} %",
-                               float(np.median(seconds))])
+        mapped = [res for res, k in zip(results, kinds) if k == (hand_name, "restarts", name)]
+        r = [res for res in mapped if res]
+        restart_rows.append(row(hand_name, name, "restarts", ISSUE_KIND) + _choice_columns(r, len(mapped))
+                            + [float(np.median([res.cpu_seconds for res in r]))])
     equivalence_rows = [
         [hand_name, points, *_equivalence_columns(
             [f for f, task in zip(probed, probes) if task[0] == hand_name and task[3] == points])]
@@ -419,13 +429,16 @@ def main() -> None:
     for hand_name in HANDS:
         found = [f for f, task in zip(bundled_probed, bundled_probes) if task[0] == hand_name]
         off = _equivalence_columns(found)[2]
-        bundled_rows.append(row(hand_name, BUNDLED_VARIANT, BUNDLED_KIND, BUNDLED_KIND) + [off])
+        mapped = [res for res, k in zip(results, kinds) if k == (hand_name, BUNDLED_KIND, BUNDLED_VARIANT)]
+        bundled_rows.append(row(hand_name, BUNDLED_VARIANT, BUNDLED_KIND, BUNDLED_KIND)
+                            + _choice_columns([res for res in mapped if res], len(mapped)) + [off])
         per_object = []
         for name in BUNDLED_OBJECTS:
             r = [res for res, k, o in zip(results, kinds, bundled_objects)
                  if k == (hand_name, BUNDLED_KIND, BUNDLED_VARIANT) and o == name]
             recovered = sum(res is not None and res.outcome(CRITERION) == "recovered" for res in r)
-            per_object.append(f"{recovered} / {len(r)}")
+            by_labels = sum(res is not None and res.chosen_met("labels", CRITERION, BOUND_MM) for res in r)
+            per_object.append(f"{recovered} / {len(r)} (labels {by_labels})")
         bundled_object_rows.append([hand_name, *per_object])
     touched_rows = []
     for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
@@ -473,14 +486,18 @@ The issue asks for the rate over 50 trials per hand "on bundled objects": here t
 {TRIALS} trials of each hand are shared out over the {len(BUNDLED_OBJECTS)} bundled objects
 ({", ".join(f"{name} {count}" for name, count in zip(BUNDLED_OBJECTS, _shares(TRIALS, len(BUNDLED_OBJECTS))))}),
 the demonstrations of each object the thumb-nearest grasps of its own D (sampled as
-above), the starts drawn with the issue's perturbation, the optimizer the best on the mug
-(the "{BUNDLED_VARIANT}" row of the restart table below: an 8192-point demo map, 5 mm band,
-drive-out, 16 palm restarts). *Off the criterion* is the equivalent-pose probe's column
-(see its section below) on these demonstrations, 8192-point maps.
+above), the starts drawn with the issue's perturbation, the optimizer the widest search of
+the restart table below (its "{BUNDLED_VARIANT}" row: an 8192-point demo map, 5 mm band,
+drive-out, attraction from 5 cm, 48 palm restarts). *Success* keeps the result of least L
+(`restart_choice = "residual"`, the default), *label choice* on the same runs the one of
+fewest label disagreements (`restart_choice = "labels"`), *any start within* is what a
+perfect choice would reach (see the restart section). *Off the criterion* is the
+equivalent-pose probe's column (see its section below) on these demonstrations,
+8192-point maps.
 
-{markdown_table(header + ["off the criterion"], bundled_rows)}
+{markdown_table(header + ["label choice", "any start within", "off the criterion"], bundled_rows)}
 
-Recovered per object (of the trials on it):
+Recovered per object (least L, of the trials on it; in brackets the label choice):
 
 {markdown_table(["hand", *BUNDLED_OBJECTS], bundled_object_rows)}
 
@@ -512,13 +529,16 @@ band, drive-out on, with the optimizer's own multi-start (`OptimizeParams.restar
 besides the trial's start, that many palm poses drawn around it with the issue's palm
 perturbation (2 cm, 20 deg: the demonstration's palm lies within that of the start; the
 joints stay the start's) are optimized, and the result of lowest L within the 2 mm bound is
-kept. *Reach 5 cm*: attractive points pull their nearest part from 5 cm instead of the
+kept (*success*). *Label choice*: on the same runs, the result within the bound whose own
+demo map (points within 5 mm of the hand) differs from the given map in the fewest labels,
+ties by L (`restart_choice = "labels"`): L sees repulsive points only where a part lies
+directly above them, the labels every one a part comes near. *Reach 5 cm*: attractive points pull their nearest part from 5 cm instead of the
 paper's 2 cm (`attract_distance_m`; the Allegro card sets 5 cm in any case). *Any start
 within*: the trials where the result of at least one of the starts meets the criterion,
 whichever L picks: what a perfect choice among these local optima would reach. Iterations
 count the QP solves of all starts. Compare the "map of 8192 points, drive-out" rows above.
 
-{markdown_table(header + ["any start within", "median CPU s per trial"], restart_rows)}
+{markdown_table(header + ["label choice", "any start within", "median CPU s per trial"], restart_rows)}
 
 ## Poses the map cannot tell from the demonstration
 
