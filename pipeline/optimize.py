@@ -58,7 +58,7 @@ import mink
 import mujoco
 import numpy as np
 
-from pipeline.errors import InputError, StageError, UnknownNameError
+from pipeline.errors import InputError, StageError
 from pipeline.geometry import nearest_part
 from pipeline.grasps import GraspSet
 from pipeline.io import write_json
@@ -84,8 +84,6 @@ log = logging.getLogger("contactgrasp.optimize")
 
 GRASPS_FILE = "grasps.npz"
 SUMMARY_FILE = "optimize.json"
-RESTART_CHOICES = ("residual", "labels")
-"""The values of ``OptimizeParams.restart_choice``."""
 
 
 @dataclasses.dataclass
@@ -123,9 +121,6 @@ class GraspOptimizer:
 
     def __init__(self, hand: HandGeometry, contact: ContactPoints, object_sdf: Any,
                  params: OptimizeParams):
-        if params.restart_choice not in RESTART_CHOICES:
-            raise UnknownNameError("restart choice", params.restart_choice, RESTART_CHOICES,
-                                   where="[optimize] restart_choice")
         model = hand.model
         self.hand = hand
         self.params = params
@@ -369,10 +364,6 @@ class GraspOptimizer:
         return self.objective(), self.contact_task.l_grasp(self.configuration)
 
 
-# --------------------------------------------------------------------------------------
-# Grasp sets <-> configurations
-
-
 def restart_pick(residuals: list[float], depths_mm: list[float], disagreements: list[int], choice: str,
                  bound_mm: float) -> int:
     """Index of the result that ``choice`` (``OptimizeParams.restart_choice``) keeps among
@@ -383,6 +374,10 @@ def restart_pick(residuals: list[float], depths_mm: list[float], disagreements: 
     if choice == "labels":
         return min(within, key=lambda i: (disagreements[i], residuals[i]))
     return min(within, key=lambda i: residuals[i])
+
+
+# --------------------------------------------------------------------------------------
+# Grasp sets <-> configurations
 
 
 def grasp_qpos(hand: Any, grasps: GraspSet) -> np.ndarray:

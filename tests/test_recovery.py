@@ -16,7 +16,7 @@ from pipeline.errors import UnknownNameError
 from pipeline.hands import load_hand
 from pipeline.objects import PreparedObject, prepare_object
 from pipeline.optimize import GraspOptimizer, GraspResult, grasp_qpos
-from pipeline.params import OptimizeParams, PrepareParams, SampleParams
+from pipeline.params import OptimizeParams, Params, PrepareParams, SampleParams
 from pipeline.recovery import (
     Perturbation,
     RecoveryCriterion,
@@ -298,7 +298,7 @@ def test_label_choice_keeps_the_result_that_reproduces_the_map(mug, barrett_demo
     assert np.array_equal(kept.qpos, demos[0]) and kept.iterations == 9
     assert by_residual.best_of(results).residual == 0.01
     with pytest.raises(UnknownNameError, match="restart choice 'contact'.*available: labels, residual"):
-        GraspOptimizer(geometry, contact, mug.sdf, dataclasses.replace(BAND, restart_choice="contact"))
+        Params().with_overrides({"optimize": {"restart_choice": "contact"}}, source="params.toml")
 
 
 def test_restart_starts_move_the_palm_alone_and_depend_on_the_start_only(mug, barrett_demos):

@@ -66,7 +66,11 @@ class Params:
                 if key not in fields:
                     raise UnknownNameError(f"parameter of [{section_name}]", key, fields, where=source)
                 changes[key] = _coerce(getattr(current, key), value, f"{source}: {section_name}.{key}")
-            sections[section_name] = dataclasses.replace(current, **changes)
+            try:
+                sections[section_name] = dataclasses.replace(current, **changes)
+            except UnknownNameError as error:  # a field's value checked by its section
+                raise UnknownNameError(error.kind, error.name, error.available,
+                                       where=f"{source}: [{section_name}]") from None
         return Params(**sections)
 
 

@@ -8,6 +8,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pipeline.errors import UnknownNameError
+
+RESTART_CHOICES = ("residual", "labels")
+"""The values of ``OptimizeParams.restart_choice``."""
+
 
 @dataclass(frozen=True)
 class OptimizeParams:
@@ -156,3 +161,8 @@ class OptimizeParams:
     coupling_cost: float = 1.0
     """Cost of mink's EqualityConstraintTask; couplings are hard QP equalities, the cost
     only scales the feedback that removes drift."""
+
+    def __post_init__(self) -> None:
+        if self.restart_choice not in RESTART_CHOICES:
+            raise UnknownNameError("restart choice", self.restart_choice, RESTART_CHOICES,
+                                   where="[optimize] restart_choice")
