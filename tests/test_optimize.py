@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from test_threads import START_METHODS
 
 import pipeline.optimize as optimize_module
 from pipeline.errors import InputError, StageError
@@ -170,7 +171,7 @@ def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
     assert compared == 6
 
 
-@pytest.mark.parametrize("method", [m for m in ("fork", "spawn") if m in multiprocessing.get_all_start_methods()])
+@pytest.mark.parametrize("method", START_METHODS)
 def test_workers_do_not_change_results(mug, tmp_path, method, monkeypatch):
     """Two workers, forked or spawned (pipeline.workers.worker_context), give one process's
     results bitwise."""

@@ -14,6 +14,7 @@ import multiprocessing
 import mujoco
 import numpy as np
 import pytest
+from test_threads import START_METHODS
 
 from pipeline import sample_kernels
 from pipeline.errors import InputError
@@ -514,7 +515,7 @@ def test_same_seed_gives_bitwise_the_same_D(prepared, tmp_path):
     assert not np.array_equal(first.extra["seed_point"][:1], other.extra["seed_point"][:1])
 
 
-@pytest.mark.parametrize("method", [m for m in ("fork", "spawn") if m in multiprocessing.get_all_start_methods()])
+@pytest.mark.parametrize("method", START_METHODS)
 def test_two_workers_give_bitwise_the_same_D_as_one(prepared, tmp_path, monkeypatch, method):
     """The seeds' chunks and their streams do not depend on who runs them: a worker process,
     forked or spawned (pipeline.workers.worker_context), running every chunk or sharing them,
