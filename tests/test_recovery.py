@@ -274,6 +274,11 @@ def test_label_disagreements_follow_the_demo_sources_rule(mug, barrett_demos):
     own_map = demo_contact_map(mug, hand, moved)
     differing = int(np.count_nonzero(own_map.labels != demo_map.labels))
     assert differing > 0 and optimizer.label_disagreements(moved) == differing
+    # A repulsion reach shorter than the contact distance: every pair is measured instead.
+    short = dataclasses.replace(params, repulse_distance_m=0.003)
+    measured = GraspOptimizer(HandGeometry.from_hand(hand, short), ContactPoints.select(demo_map, short, 0),
+                              mug.sdf, short)
+    assert measured.label_disagreements(moved) == differing and measured.label_disagreements(demos[0]) == 0
 
 
 def test_label_choice_keeps_the_result_that_reproduces_the_map(mug, barrett_demos):
