@@ -21,8 +21,8 @@ demonstration's, elsewhere). A last table repeats the issue-size starts of the 5
 drive-out variant on other demonstrations: the 50 grasps of D whose demo maps attract the most links
 (``pipeline.recovery.contact_rich_demos``), to see whether more contact pins the pose down.
 The issue's protocol is also run on every bundled object (``BUNDLED_OBJECTS``: the trials
-of each hand shared out over them, the best variant on the mug, with the equivalent-pose
-probe on their demonstrations). Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
+of each hand shared out over them, the widest restart search, both restart choices, with
+the equivalent-pose probe on their demonstrations). Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
 drawn around the start, the result of least L kept, or the one whose contact disagrees
 least with the map's labels), and a probe for poses the map cannot
 tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
