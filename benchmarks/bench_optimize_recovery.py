@@ -21,10 +21,10 @@ demonstration's, elsewhere). A last table repeats the issue-size starts of the 5
 drive-out variant on other demonstrations: the 50 grasps of D whose demo maps attract the most links
 (``pipeline.recovery.contact_rich_demos``), to see whether more contact pins the pose down.
 The issue's protocol is also run on every bundled object (``BUNDLED_OBJECTS``: the trials
-of each hand shared out over them, the widest restart search, both restart choices, with
+of each hand shared out over them, the widest restart search, every restart choice, with
 the equivalent-pose probe on their demonstrations). Two more sections: the optimizer's multi-start (``OptimizeParams.restarts``: palm poses
-drawn around the start, the result of least L kept, or the one whose contact disagrees
-least with the map's labels), and a probe for poses the map cannot
+drawn around the start, the result of least L kept, or the one whose contact reproduces
+the map best: fewest labels differing, or least band violation), and a probe for poses the map cannot
 tell from the demonstration (``pipeline.recovery.equivalent_pose``: the palm walked off it
 while the map's terms stay as low as at the demonstration).
 Run as ``.venv/bin/python -m benchmarks.bench_optimize_recovery``.
@@ -112,8 +112,8 @@ BUNDLED_VARIANT = "map of 8192 points, drive-out, reach 5 cm, 48 palm restarts"
 out over every bundled object (the first objects in name order get one more where they
 do not divide evenly), each object's demonstrations its own D's thumb-nearest grasps,
 optimized with the widest search of the restart rows (the last one), its results kept by
-either restart choice (``OptimizeParams.restart_choice``: least L, or fewest label
-disagreements, both scored on the same runs)."""
+every restart choice (``OptimizeParams.restart_choice``: least L, fewest label
+disagreements or least band violation, all scored on the same runs)."""
 BUNDLED_KIND = "issue-size, bundled objects"
 EQUIVALENCE_POINTS = (8192, 32768)
 EQUIVALENCE_OFFSETS_M = (0.002, 0.004, 0.006, 0.008, 0.010)
@@ -141,6 +141,9 @@ RICH_KIND = "issue-size, demos touching the most links"
 CRITERION = RecoveryCriterion()
 BOUND_MM = 2.0
 """The stage's penetration bound (OptimizeParams.max_penetration_m), millimetres."""
+MAP_CHOICES = ("labels", "band")
+"""The restart choices besides least L (``OptimizeParams.restart_choice``) that the
+restart tables score on the same runs."""
 
 _CACHE: dict = {}
 
@@ -270,11 +273,11 @@ def trial(task: tuple) -> TrialResult | None:
 
 
 def _choice_columns(results: list[TrialResult], trials: int) -> list[str]:
-    """The restart tables' "label choice" and "any start within" rates of ``results`` (the
-    trials with a map) over ``trials`` trials."""
-    labels = sum(res.chosen_met("labels", CRITERION, BOUND_MM) for res in results)
+    """The restart tables' "label choice", "band choice" and "any start within" rates of
+    ``results`` (the trials with a map) over ``trials`` trials."""
+    chosen = [sum(res.chosen_met(choice, CRITERION, BOUND_MM) for res in results) for choice in MAP_CHOICES]
     within = sum(res.any_start_met(CRITERION) for res in results)
-    return [f"{100 * labels / trials:.0f} %", f"{100 * within / trials:.0f} %"]
+    return [f"{100 * count / trials:.0f} %" for count in chosen] + [f"{100 * within / trials:.0f} %"]
 
 
 def _equivalence_columns(found: list) -> list:
@@ -437,8 +440,9 @@ def main() -> None:
             r = [res for res, k, o in zip(results, kinds, bundled_objects)
                  if k == (hand_name, BUNDLED_KIND, BUNDLED_VARIANT) and o == name]
             recovered = sum(res is not None and res.outcome(CRITERION) == "recovered" for res in r)
-            by_labels = sum(res is not None and res.chosen_met("labels", CRITERION, BOUND_MM) for res in r)
-            per_object.append(f"{recovered} / {len(r)} (labels {by_labels})")
+            by_map = [sum(res is not None and res.chosen_met(choice, CRITERION, BOUND_MM) for res in r)
+                      for choice in MAP_CHOICES]
+            per_object.append(f"{recovered} / {len(r)} ({', '.join(f'{c} {n}' for c, n in zip(MAP_CHOICES, by_map))})")
         bundled_object_rows.append([hand_name, *per_object])
     touched_rows = []
     for hand_name, (variant, kind) in itertools.product(HANDS, TOUCHED_ROWS):
@@ -490,14 +494,15 @@ above), the starts drawn with the issue's perturbation, the optimizer the widest
 the restart table below (its "{BUNDLED_VARIANT}" row: an 8192-point demo map, 5 mm band,
 drive-out, attraction from 5 cm, 48 palm restarts). *Success* keeps the result of least L
 (`restart_choice = "residual"`, the default), *label choice* on the same runs the one of
-fewest label disagreements (`restart_choice = "labels"`), *any start within* is what a
+fewest label disagreements (`restart_choice = "labels"`), *band choice* the one of least
+band violation (`"band"`), *any start within* is what a
 perfect choice would reach (see the restart section). *Off the criterion* is the
 equivalent-pose probe's column (see its section below) on these demonstrations,
 8192-point maps.
 
-{markdown_table(header + ["label choice", "any start within", "off the criterion"], bundled_rows)}
+{markdown_table(header + ["label choice", "band choice", "any start within", "off the criterion"], bundled_rows)}
 
-Recovered per object (least L, of the trials on it; in brackets the label choice):
+Recovered per object (least L, of the trials on it; in brackets the label and band choices):
 
 {markdown_table(["hand", *BUNDLED_OBJECTS], bundled_object_rows)}
 
@@ -532,13 +537,18 @@ joints stay the start's) are optimized, and the result of lowest L within the 2 
 kept (*success*). *Label choice*: on the same runs, the result within the bound whose own
 demo map (points within 5 mm of the hand) differs from the given map in the fewest labels,
 ties by L (`restart_choice = "labels"`): L sees repulsive points only where a part lies
-directly above them, the labels every one a part comes near. *Reach 5 cm*: attractive points pull their nearest part from 5 cm instead of the
+directly above them, the labels every one a part comes near. *Band choice*: the result
+within the bound of least band violation, ties by L (`restart_choice = "band"`): the sum of
+squared distances by which points lie on the wrong side of 5 mm (an attractive point
+farther from the hand, a repulsive one nearer), which tells apart results that miss the
+same number of labels by different margins. *Reach 5 cm*: attractive points pull their nearest part from 5 cm instead of the
 paper's 2 cm (`attract_distance_m`; the Allegro card sets 5 cm in any case). *Any start
 within*: the trials where the result of at least one of the starts meets the criterion,
 whichever L picks: what a perfect choice among these local optima would reach. Iterations
 count the QP solves of all starts. Compare the "map of 8192 points, drive-out" rows above.
 
-{markdown_table(header + ["label choice", "any start within", "median CPU s per trial"], restart_rows)}
+{markdown_table(header + ["label choice", "band choice", "any start within", "median CPU s per trial"],
+                 restart_rows)}
 
 ## Poses the map cannot tell from the demonstration
 

@@ -28,9 +28,9 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   QP solves of both phases.
 - With ``restarts`` > 0 the grasp is also optimized from that many palm poses drawn
   around its start (seeded by the start itself), and the result of least L within the
-  penetration bound is returned (or, with ``restart_choice = "labels"``, the one whose
-  contact disagrees least with the map's labels); ``iterations`` counts the QP solves
-  of all starts.
+  penetration bound is returned (or, with ``restart_choice = "labels"`` or ``"band"``,
+  the one whose contact reproduces the map best: ``GraspOptimizer.map_fit``);
+  ``iterations`` counts the QP solves of all starts.
 
 Couplings (Barrett) are hard equality rows of the QP rather than a reduced DOF space:
 the tasks keep one Jacobian layout (MuJoCo's nv columns) for every hand, the coupled
@@ -255,37 +255,55 @@ class GraspOptimizer:
 
     def best_of(self, results: list[GraspResult]) -> GraspResult:
         """The result that ``restart_choice`` picks among those within
-        ``max_penetration_m`` (among all if none is): least L, or fewest
-        :meth:`label_disagreements` then least L; with ``iterations`` the QP solves of all
-        of them and the first one's initial L_grasp (the given start's)."""
+        ``max_penetration_m`` (among all if none is): least L, or best :meth:`map_fit`
+        (fewest label disagreements, or least band violation) then least L; with
+        ``iterations`` the QP solves of all of them and the first one's initial L_grasp
+        (the given start's)."""
         choice = self.params.restart_choice
-        labels = ([self.label_disagreements(r.qpos) for r in results] if choice == "labels" and len(results) > 1
-                  else [0] * len(results))
-        best = results[restart_pick([r.residual for r in results], [r.penetration_mm for r in results], labels,
+        fits = ([self.map_fit(r.qpos) for r in results] if choice != "residual" and len(results) > 1
+                else [(0, 0.0)] * len(results))
+        best = results[restart_pick([r.residual for r in results], [r.penetration_mm for r in results], fits,
                                     choice, 1e3 * self.params.max_penetration_m)]
         if len(results) == 1:
             return best
         return dataclasses.replace(best, iterations=sum(r.iterations for r in results),
                                    l_grasp_initial=results[0].l_grasp_initial)
 
-    def label_disagreements(self, qpos: np.ndarray) -> int:
-        """Contact points whose label differs from the one the grasp ``qpos`` (nq,) gives
-        them as a demonstration: attractive points with no hand part within
-        ``label_contact_distance_m``, repulsive points with one (the demo source's rule
-        over the points in use)."""
+    def map_fit(self, qpos: np.ndarray) -> tuple[int, float]:
+        """How far the grasp ``qpos`` (nq,) is from reproducing the contact map as a
+        demonstration, over the points in use, with d the distance of a point to its
+        nearest hand part and delta ``label_contact_distance_m`` (the demo source's rule:
+        a point is attractive where d <= delta).
+
+        Returns:
+            (disagreements, band violation): the points whose label differs from the one
+            that rule gives them at this grasp; and the sum of (d - delta)^2 over
+            attractive points with d > delta and of (delta - d)^2 over repulsive points
+            with d < delta, m^2 (zero exactly where every label agrees, and it grows with
+            how far each point lies on the wrong side).
+        """
         self.configuration.update(np.asarray(qpos, dtype=float))
         hand, task = self.hand, self.contact_task
-        contact, distance = task.contact, self.params.label_contact_distance_m
-        if task.reach.min() >= distance:
-            # The contact task's nearest parts cover every point nearer than its reach,
-            # which holds those within the distance (but for one exactly at the reach, a
+        contact, delta = task.contact, self.params.label_contact_distance_m
+        data = self.configuration.data
+        if task.reach.min() >= delta:
+            # The contact task's nearest parts cover every point nearer than its reach
+            # (those within delta among them, but for one exactly at the reach, a
             # measure-zero case): ~40x faster than all the pairs (Barrett, 8192 points).
-            index, dist, _, _ = task.nearest(self.configuration.data)
-            touched = np.zeros(len(contact.points), dtype=bool)
-            touched[index[dist <= distance]] = True
+            # Only an attractive point beyond the reach needs its distance measured.
+            index, dist, _, _ = task.nearest(data)
+            distance = np.full(len(contact.points), np.inf)
+            distance[index] = dist
+            far = np.flatnonzero(contact.attractive & np.isinf(distance))
+            if far.size:
+                distance[far] = nearest_part(hand.model, data, hand.geom_ids, contact.points[far])[0]
         else:
-            touched = nearest_part(hand.model, self.configuration.data, hand.geom_ids, contact.points)[0] <= distance
-        return int(np.count_nonzero(touched != contact.attractive))
+            distance = nearest_part(hand.model, data, hand.geom_ids, contact.points)[0]
+        attractive = contact.attractive
+        disagreements = int(np.count_nonzero((distance <= delta) != attractive))
+        excess = np.where(attractive, distance - delta, delta - distance)
+        band = float(np.sum(np.square(np.maximum(excess, 0.0))))
+        return disagreements, band
 
     def _descend(self, qpos: np.ndarray) -> GraspResult:
         """Levenberg-Marquardt from ``qpos`` (nq,), after the drive-out phase if ``qpos``
@@ -372,15 +390,18 @@ class GraspOptimizer:
         return self.objective(), self.contact_task.l_grasp(self.configuration)
 
 
-def restart_pick(residuals: list[float], depths_mm: list[float], disagreements: list[int], choice: str,
+def restart_pick(residuals: list[float], depths_mm: list[float], fits: list[tuple[int, float]], choice: str,
                  bound_mm: float) -> int:
     """Index of the result that ``choice`` (``OptimizeParams.restart_choice``) keeps among
-    results with these L, penetration depths (mm) and label disagreements: among those
-    within ``bound_mm`` (all if none is), least L (``"residual"``) or fewest disagreements
-    then least L (``"labels"``)."""
+    results with these L, penetration depths (mm) and :meth:`GraspOptimizer.map_fit`
+    answers: among those within ``bound_mm`` (all if none is), least L (``"residual"``),
+    fewest label disagreements (``"labels"``) or least band violation (``"band"``), ties
+    by L."""
     within = [i for i, depth in enumerate(depths_mm) if depth <= bound_mm] or list(range(len(residuals)))
     if choice == "labels":
-        return min(within, key=lambda i: (disagreements[i], residuals[i]))
+        return min(within, key=lambda i: (fits[i][0], residuals[i]))
+    if choice == "band":
+        return min(within, key=lambda i: (fits[i][1], residuals[i]))
     return min(within, key=lambda i: residuals[i])
 
 

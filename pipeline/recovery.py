@@ -91,9 +91,9 @@ class TrialResult:
         start_errors: (palm mm, angle deg, joint RMS rad) of the result of every start
             the optimizer's restarts optimized (the given start first); empty without
             restarts. The result above is the one ``OptimizeParams.restart_choice`` kept.
-        start_scores: (L, penetration mm, label disagreements) of the same results, so
-            that either restart choice can be scored on the same trial
-            (:meth:`chosen_met`).
+        start_scores: (L, penetration mm, label disagreements, band violation m^2) of
+            the same results (``GraspOptimizer.map_fit``), so that every restart choice
+            can be scored on the same trial (:meth:`chosen_met`).
     """
 
     palm_mm: float
@@ -109,14 +109,14 @@ class TrialResult:
     touched_joints: int = 0
     touched_joint_rms_rad: float = float("nan")
     start_errors: tuple[tuple[float, float, float], ...] = ()
-    start_scores: tuple[tuple[float, float, int], ...] = ()
+    start_scores: tuple[tuple[float, float, int, float], ...] = ()
 
     def chosen_met(self, choice: str, criterion: RecoveryCriterion, bound_mm: float) -> bool:
         """True if the start result that ``choice`` (``OptimizeParams.restart_choice``)
         keeps, with the penetration bound ``bound_mm``, meets ``criterion``."""
-        residuals, depths, labels = zip(*self.start_scores)
-        return criterion.met(*self.start_errors[restart_pick(list(residuals), list(depths), list(labels), choice,
-                                                              bound_mm)])
+        residuals, depths = [s[0] for s in self.start_scores], [s[1] for s in self.start_scores]
+        fits = [s[2:] for s in self.start_scores]
+        return criterion.met(*self.start_errors[restart_pick(residuals, depths, fits, choice, bound_mm)])
 
     def any_start_met(self, criterion: RecoveryCriterion) -> bool:
         """True if the result of one of the optimizer's starts meets ``criterion``, whichever
@@ -356,7 +356,7 @@ def run_trial(optimizer: Any, hand: Any, demo: np.ndarray, start: np.ndarray, ho
             result = hop
     cpu_seconds = time.process_time() - started
     start_errors = [pose_error(hand, r.qpos, demo) for r in results] if len(results) > 1 else []
-    start_scores = ([(r.residual, r.penetration_mm, optimizer.label_disagreements(r.qpos)) for r in results]
+    start_scores = ([(r.residual, r.penetration_mm, *optimizer.map_fit(r.qpos)) for r in results]
                     if len(results) > 1 else [])
     moved = pose_error(hand, result.qpos, optimizer.clip_to_limits(start))
     return TrialResult(*pose_error(hand, result.qpos, demo), residual=float(result.residual),

@@ -8,11 +8,13 @@ import dataclasses
 from pathlib import Path
 
 import mink
+import mujoco
 import numpy as np
 import pytest
 from test_tasks import finite_difference, hand_near_sphere, sphere_contact_map
 
 from pipeline.errors import UnknownNameError
+from pipeline.geometry import nearest_part, update_kinematics
 from pipeline.hands import load_hand
 from pipeline.objects import PreparedObject, prepare_object
 from pipeline.optimize import GraspOptimizer, GraspResult, grasp_qpos
@@ -249,43 +251,61 @@ def test_restarts_keep_the_lowest_residual_of_their_starts(mug, barrett_demos):
         assert multi.any_start_met(RecoveryCriterion()) >= RecoveryCriterion().met(*plain_errors)
         # Either choice scored from the trial's records is the one the optimizer makes.
         assert len(multi.start_scores) == 5 and multi.start_scores[0][0] == plain.residual
-        labelled = run_trial(GraspOptimizer(geometry, contact, mug.sdf,
-                                            dataclasses.replace(restarting, restart_choice="labels")),
-                             hand, demo, start)
-        assert labelled.start_scores == multi.start_scores and labelled.start_errors == multi.start_errors
-        for choice, trial in (("residual", multi), ("labels", labelled)):
+        for choice in ("residual", "labels", "band"):
+            trial = run_trial(GraspOptimizer(geometry, contact, mug.sdf,
+                                             dataclasses.replace(restarting, restart_choice=choice)),
+                              hand, demo, start)
+            assert trial.start_scores == multi.start_scores and trial.start_errors == multi.start_errors
             kept = (trial.palm_mm, trial.angle_deg, trial.joint_rms_rad)
             assert kept in trial.start_errors
             for criterion in (RecoveryCriterion(), RecoveryCriterion(kept[0] + 1e-6, kept[1] + 1e-6, kept[2] + 1e-9)):
                 assert multi.chosen_met(choice, criterion, 2.0) == criterion.met(*kept)
 
 
-def test_label_disagreements_follow_the_demo_sources_rule(mug, barrett_demos):
+def test_map_fit_follows_the_demo_sources_rule(mug, barrett_demos):
     """The optimizer's label count is the demo source's own rule: none at the
     demonstration, and at another pose exactly the points whose label that pose's own
-    ``contact --demo`` map gives differently (every point in use, no subsampling)."""
+    ``contact --demo`` map gives differently (every point in use, no subsampling). The
+    band violation is zero at the demonstration and, elsewhere, the squared distances by
+    which points lie on the wrong side of 5 mm, from every part's exact distance."""
     hand, demos = barrett_demos
     params = dataclasses.replace(BAND, max_attractive_points=10**6, max_repulsive_points=10**6)
     demo_map = demo_contact_map(mug, hand, demos[0])
-    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), ContactPoints.select(demo_map, params, 0),
-                               mug.sdf, params)
-    assert optimizer.label_disagreements(demos[0]) == 0
+    contact = ContactPoints.select(demo_map, params, 0)
+    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), contact, mug.sdf, params)
+    assert optimizer.map_fit(demos[0]) == (0, 0.0)
+    # Far enough that some attractive points leave the contact task's 2 cm reach.
     moved = perturb(hand, demos[0], np.random.default_rng(5), Perturbation().scaled(0.25, 0.25, 0.0))
+    rotation = np.zeros(9)
+    mujoco.mju_quat2Mat(rotation, demos[0][3:7])
+    far = demos[0].copy()
+    far[:3] -= 0.04 * rotation.reshape(3, 3) @ np.asarray(hand.approach_axis, dtype=float)  # palm backed off
     own_map = demo_contact_map(mug, hand, moved)
     differing = int(np.count_nonzero(own_map.labels != demo_map.labels))
-    assert differing > 0 and optimizer.label_disagreements(moved) == differing
+    data = mujoco.MjData(hand.model)
+    for qpos in (moved, far):
+        data.qpos[:] = qpos
+        update_kinematics(hand.model, data)
+        distance = nearest_part(hand.model, data, optimizer.hand.geom_ids, contact.points)[0]
+        wrong_side = np.where(contact.attractive, distance - 0.005, 0.005 - distance)
+        band = float(np.sum(np.maximum(wrong_side, 0.0) ** 2))
+        disagreements, measured_band = optimizer.map_fit(qpos)
+        assert disagreements == int(np.count_nonzero(wrong_side > 0)) and measured_band == pytest.approx(band, rel=1e-9)
+    assert np.any(distance[contact.attractive] > params.attract_distance_m)  # the far pose tests the exact fallback
+    assert optimizer.map_fit(moved)[0] == differing > 0
     # A repulsion reach shorter than the contact distance: every pair is measured instead.
     short = dataclasses.replace(params, repulse_distance_m=0.003)
     measured = GraspOptimizer(HandGeometry.from_hand(hand, short), ContactPoints.select(demo_map, short, 0),
                               mug.sdf, short)
-    assert measured.label_disagreements(moved) == differing and measured.label_disagreements(demos[0]) == 0
+    assert measured.map_fit(moved) == pytest.approx(optimizer.map_fit(moved), rel=1e-9)
+    assert measured.map_fit(demos[0]) == (0, 0.0)
 
 
-def test_label_choice_keeps_the_result_that_reproduces_the_map(mug, barrett_demos):
-    """Among results within the penetration bound, ``restart_choice = "labels"`` keeps the
-    one of fewest label disagreements even where another has a lower L, "residual" the
-    lower L; a result deeper than the bound is passed over by both; an unknown choice is
-    refused with the choices listed."""
+def test_map_choices_keep_the_result_that_reproduces_the_map(mug, barrett_demos):
+    """Among results within the penetration bound, ``restart_choice = "labels"`` and
+    ``"band"`` keep the one that reproduces the map even where another has a lower L,
+    "residual" the lower L; a result deeper than the bound is passed over by all; an
+    unknown choice is refused with the choices listed."""
     hand, demos = barrett_demos
     contact = ContactPoints.select(demo_contact_map(mug, hand, demos[0]), BAND, 0)
     geometry = HandGeometry.from_hand(hand, BAND)
@@ -296,13 +316,14 @@ def test_label_choice_keeps_the_result_that_reproduces_the_map(mug, barrett_demo
                            penetration_mm=depth_mm, converged=True)
 
     results = [result(moved, 0.01, 0.5), result(demos[0], 0.02, 0.5), result(moved, 0.001, 2.5)]
-    by_labels = GraspOptimizer(geometry, contact, mug.sdf, dataclasses.replace(BAND, restart_choice="labels"))
     by_residual = GraspOptimizer(geometry, contact, mug.sdf, BAND)
-    assert by_labels.label_disagreements(moved) > 0
-    kept = by_labels.best_of(results)
-    assert np.array_equal(kept.qpos, demos[0]) and kept.iterations == 9
+    assert min(by_residual.map_fit(moved)) > 0
+    for choice in ("labels", "band"):
+        kept = GraspOptimizer(geometry, contact, mug.sdf, dataclasses.replace(BAND, restart_choice=choice)
+                              ).best_of(results)
+        assert np.array_equal(kept.qpos, demos[0]) and kept.iterations == 9
     assert by_residual.best_of(results).residual == 0.01
-    with pytest.raises(UnknownNameError, match="restart choice 'contact'.*available: labels, residual"):
+    with pytest.raises(UnknownNameError, match="restart choice 'contact'.*available: band, labels, residual"):
         Params().with_overrides({"optimize": {"restart_choice": "contact"}}, source="params.toml")
 
 

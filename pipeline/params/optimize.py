@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from pipeline.errors import UnknownNameError
 
-RESTART_CHOICES = ("residual", "labels")
+RESTART_CHOICES = ("residual", "labels", "band")
 """The values of ``OptimizeParams.restart_choice``."""
 
 
@@ -128,18 +128,20 @@ class OptimizeParams:
     the order it runs in."""
     restart_choice: str = "residual"
     """Which of the starts' results ``restarts`` keeps, among those within
-    ``max_penetration_m`` (all if none is): ``"residual"``, the one of least L; or
-    ``"labels"``, the one whose contact reproduces the map best: fewest contact points whose
-    label differs from the one the grasp would give them as a demonstration (attractive
-    where a hand part lies within ``label_contact_distance_m``), ties by least L. L keeps
-    repulsive points only where a part lies directly above them (``tau_n``), the labels
-    count every one a part comes near; on the recovery benchmark's bundled objects with 48
-    restarts the label choice recovered 46 / 36 / 30 of 50 demonstrations (barrett /
-    allegro / human20) against least L's 43 / 28 / 31."""
+    ``max_penetration_m`` (all if none is): ``"residual"``, the one of least L; or the one
+    whose contact reproduces the map best as a demonstration (a hand part within
+    ``label_contact_distance_m`` of every attractive point and of no repulsive one;
+    ``GraspOptimizer.map_fit``), ties by least L: ``"labels"``, fewest points whose
+    label differs, or ``"band"``, least sum of squared distances by which points lie on
+    the wrong side of that distance. L keeps repulsive points only where a part lies
+    directly above them (``tau_n``), the map's labels count every one a part comes near.
+    On the recovery benchmark's bundled objects with 48 restarts (50 trials per hand,
+    barrett / allegro / human20) least L recovered 43 / 28 / 31, the labels 46 / 36 / 30
+    and the band 49 / 37 / 30 in the analysis that proposed it (the same runs)."""
     label_contact_distance_m: float = 0.005
     """A contact point counts as touched by the grasp when a hand part lies within this
-    distance of it (``restart_choice = "labels"``); the demo source's own definition
-    (``ContactParams.demo_distance_m``), metres."""
+    distance of it (``restart_choice = "labels"`` or ``"band"``); the demo source's own
+    definition (``ContactParams.demo_distance_m``), metres."""
     restart_translation_m: float = 0.02
     """A restart's palm shift, uniform in [0, this] along a uniformly random direction,
     metres (the recovery protocol's start error)."""
