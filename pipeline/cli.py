@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import tyro  # noqa: E402
 
+from pipeline.cli_args import SetOverrides, set_items  # noqa: E402
 from pipeline.errors import ContactGraspError, InputError  # noqa: E402
 from pipeline.evaluate import Eval  # noqa: E402
 
@@ -40,8 +41,9 @@ class Common:
     """Worker processes for stages that parallelize over grasps."""
     params: Path | None = None
     """A TOML file of parameter overrides, one table per stage ([optimize] lambda_a = 120)."""
-    set: tuple[str, ...] = ()
-    """Parameter overrides SECTION.FIELD=VALUE, applied after --params (e.g. sample.n_approach_points=32)."""
+    set: SetOverrides = ()
+    """Parameter overrides SECTION.FIELD=VALUE, applied after --params (e.g. sample.n_approach_points=32);
+    repeat --set or list several after one."""
     verbose: Annotated[bool, tyro.conf.arg(aliases=["-v"])] = False
     """Debug logs, and a traceback on errors."""
 
@@ -49,7 +51,7 @@ class Common:
         from pipeline.params import load_params
         from pipeline.stages import RunContext
 
-        params = load_params(self.params, list(self.set))
+        params = load_params(self.params, set_items(self.set))
         if param_overrides:
             params = params.with_overrides(param_overrides, source="command line")
         return RunContext(runs_dir=self.runs_dir, params=params, seed=self.seed, workers=self.workers)

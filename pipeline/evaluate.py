@@ -42,6 +42,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from pipeline.cli_args import SetOverrides, set_items
 from pipeline.errors import InputError, StageError, UnknownNameError
 from pipeline.geometry import nearest_part
 from pipeline.grasps import GraspSet, pose_distance, read_grasp_json
@@ -887,15 +888,16 @@ class Eval:
     """Worker processes of the optimize stage."""
     params: Path | None = None
     """A TOML file of parameter overrides, one table per stage."""
-    set: tuple[str, ...] = ()
-    """Parameter overrides SECTION.FIELD=VALUE (e.g. sample.n_steps=100)."""
+    set: SetOverrides = ()
+    """Parameter overrides SECTION.FIELD=VALUE (e.g. sample.n_steps=100); repeat --set or list
+    several after one."""
     verbose: Annotated[bool, tyro.conf.arg(aliases=["-v"])] = False
     """Debug logs, and a traceback on errors."""
 
     def __call__(self) -> None:
         from pipeline.params import load_params
 
-        params = load_params(self.params, list(self.set))
+        params = load_params(self.params, set_items(self.set))
         if self.n_approach_points is not None:
             params = params.with_overrides({"sample": {"n_approach_points": self.n_approach_points}},
                                            source="--n-approach-points")

@@ -63,6 +63,26 @@ def test_second_prepare_does_no_work_and_a_parameter_change_reruns_only_dependen
     assert any(line.startswith("missing") and "shake" in line for line in lines)
 
 
+def test_every_set_applies_repeated_or_listed(tmp_path: Path, capsys) -> None:
+    """``--set a --set b`` and ``--set a b`` both apply a and b: a repeated option used to keep
+    only its last value, silently dropping the others (the README's recipes repeat it)."""
+    runs = tmp_path / "runs"
+    spec = str(bundled_spec(OBJECT, "use"))
+    code, _, _ = cli("prepare", str(bundled_mesh(OBJECT)), "--name", OBJECT, runs=runs, capsys=capsys)
+    assert code == 0
+    manifest_path = runs / OBJECT / "contact" / "use" / "manifest.json"
+    for sets in (["--set", "contact.n_points=512", "--set", "contact.tau_t=0.4"],
+                 ["--set", "contact.n_points=640", "contact.tau_t=0.45"],
+                 ["--set", "contact.n_points=768", "contact.tau_t=0.5", "--set", "contact.demo_distance_m=0.004"]):
+        code, _, err = cli("contact", OBJECT, "--intent", "use", "--spec", spec, *sets, runs=runs, capsys=capsys)
+        assert code == 0, err
+        recorded = json.loads(manifest_path.read_text())["inputs"]["params"]
+        for item in sets[1:]:
+            if item != "--set":
+                field, value = item.removeprefix("contact.").split("=")
+                assert recorded[field] == pytest.approx(float(value)), (sets, field)
+
+
 @pytest.mark.parametrize("name", ["../escape", "a/b", "..", "bad name", "x\\y"])
 def test_object_names_cannot_leave_the_runs_dir(tmp_path: Path, capsys, name: str) -> None:
     runs = tmp_path / "runs"
