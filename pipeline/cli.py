@@ -20,7 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import tyro  # noqa: E402
 
 from pipeline.cli_args import SetOverrides, set_items  # noqa: E402
-from pipeline.errors import ContactGraspError, InputError  # noqa: E402
+from pipeline.errors import ContactGraspError, InputError, StageError  # noqa: E402
 from pipeline.evaluate import Eval  # noqa: E402
 
 log = logging.getLogger("contactgrasp.cli")
@@ -315,7 +315,7 @@ class Status:
 
     def __call__(self) -> None:
         from pipeline.make import state_of
-        from pipeline.stages import item_stages, prepared_objects
+        from pipeline.stages import contact_stage, item_stages, prepare_stage, prepared_objects
 
         ctx = self.common.context()
         objects = list(self.objects) or prepared_objects(ctx)
@@ -324,8 +324,23 @@ class Status:
             return
         seen = set()
         for name in objects:
+            try:
+                prepare_stage(ctx, name)
+            except ContactGraspError as error:
+                print(f"{'error':<10} {name}: {error}")
+                continue
+            intents = []
+            for intent in self.intents:
+                try:
+                    contact_stage(ctx, name, intent)
+                except StageError as error:  # no map and nothing to make one from: once, not per hand
+                    print(f"{'missing':<10} {'contact':<9} {name} / {intent}: {error}")
+                    continue
+                except ContactGraspError:
+                    pass  # reported below with the stages it stops
+                intents.append(intent)
             for hand in self.hands:
-                for intent in self.intents:
+                for intent in intents:
                     try:
                         stages = item_stages(ctx, name, hand, intent)
                     except ContactGraspError as error:

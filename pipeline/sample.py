@@ -30,6 +30,7 @@ calls (:func:`release_workers` stops them).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
 import functools
@@ -2056,6 +2057,12 @@ def release_workers() -> None:
     if _POOL is not None and _POOL.owner == os.getpid():
         _POOL.close(wait=True)
     _POOL = None
+
+
+# Left to the interpreter's shutdown, a live pool's executor is collected after the modules
+# its callbacks use are gone: every command that sampled in workers ended on an
+# "Exception ignored in ... weakref_cb" traceback.
+atexit.register(release_workers)
 
 
 def _portable_object(obj: Any) -> Any:

@@ -318,6 +318,9 @@ def report_stage(ctx: RunContext, reports_dir: Path, name: str, hands: list[str]
     prepare = prepare_stage(ctx, name)
     upstream: list[Stage] = [prepare]
     files: dict[str, Path] = {}
+    # An intent without a contact map has no runs to show (and no stage graph to build).
+    contacts = {intent: contact_stage_if_present(ctx, name, intent) for intent in intents}
+    mapped = [intent for intent in intents if contacts[intent] is not None]
     for hand in hands:
         sample = sample_stage(ctx, name, hand)
         if sample.read_manifest() is None:
@@ -325,15 +328,12 @@ def report_stage(ctx: RunContext, reports_dir: Path, name: str, hands: list[str]
         upstream.append(sample)
         hand_name = load_hand_cached(hand).name
         files.update({f"{hand_name}:{k}": v for k, v in hand_files(load_hand_cached(hand)).items()})
-        for intent in intents:
+        for intent in mapped:
             for factory in (rank_stage, shake_stage):
                 stage = factory(ctx, name, hand, intent)
                 if stage.read_manifest() is not None:
                     upstream.append(stage)
-    for intent in intents:
-        contact = contact_stage_if_present(ctx, name, intent)
-        if contact is not None:
-            upstream.append(contact)
+    upstream += [contacts[intent] for intent in mapped]
     folder = Path(reports_dir) / object_folder(ctx, name).name
     params = ctx.params.report
 

@@ -104,3 +104,40 @@ def test_errors_are_one_line_with_a_nonzero_exit(tmp_path: Path, capsys) -> None
 
     code, _, err = cli("sample", OBJECT, "--hand", "no_such_hand", runs=runs, capsys=capsys)
     assert code == 2 and "no_such_hand" in err and "allegro" in err
+
+
+def test_own_object_path_with_one_intent_ends_in_a_report_and_a_clean_exit(tmp_path: Path) -> None:
+    """The README's path for your own mesh (prepare, contact --spec, run) with the one intent
+    it has a map for: every stage and the report run, exit 0, and nothing on stderr but the
+    log; then a full-size sample in workers exits as cleanly, and status says once that
+    the other default intent has no map. Before, the report step
+    demanded a handoff map the object never had (exit 2 after every stage had run), and a
+    sample whose chunks went to workers ended on an "Exception ignored" traceback from the
+    pool left to the interpreter's shutdown (a D of a few chunks, as the small run's, starts
+    no pool)."""
+    mesh = tmp_path / "my_cup.obj"  # no spec beside it: nothing bundled is picked up
+    mesh.write_bytes(bundled_mesh(OBJECT).read_bytes())
+    small = ["--params", str(Path(__file__).parent / "fixtures" / "small_run.toml"), "--set", "contact.n_points=512"]
+    runs, reports = tmp_path / "runs", tmp_path / "reports"
+    steps = [["prepare", str(mesh), "--name", "my_cup"],
+             ["contact", "my_cup", "--intent", "use", "--spec", str(bundled_spec(OBJECT, "use")), *small],
+             ["run", "my_cup", "--hand", "barrett", "--intent", "use", "--workers", "2",
+              "--reports-dir", str(reports), *small],
+             ["sample", "my_cup", "--hand", "barrett", "--workers", "2", "--force"]]
+    for step in steps:
+        result = subprocess.run([sys.executable, "-m", "pipeline.cli", *step, "--runs-dir", str(runs)],
+                                capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+        problems = [line for line in result.stderr.splitlines() if not line.startswith(("INFO ", "WARNING "))]
+        assert problems == [], result.stderr
+    page = (reports / "my_cup" / "index.html").read_text()
+    assert "use" in page and (runs / "my_cup" / "barrett" / "use" / "shake" / "summary.csv").exists()
+    assert not (runs / "my_cup" / "contact" / "handoff").exists()
+    # status names the missing map once, not as an error per hand, and still lists the use
+    # intent's stages (stale: the sample reran at full size, and status reads the defaults).
+    result = subprocess.run([sys.executable, "-m", "pipeline.cli", "status", "my_cup", "--runs-dir", str(runs)],
+                            capture_output=True, text=True)
+    lines = result.stdout.splitlines()
+    assert result.returncode == 0 and not any(line.startswith("error") for line in lines), result.stdout
+    assert [line.split(":")[0] for line in lines if "handoff" in line] == ["missing    contact   my_cup / handoff"]
+    assert "stale      optimize  my_cup / barrett / use" in lines
