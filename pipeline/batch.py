@@ -73,6 +73,16 @@ class Task:
             return [prepare, ("contact", self.object, self.intent), ("sample", self.object, self.hand)]
         return [("item", self.object, h, i) for h in self.hands for i in self.intents]
 
+    def blocked_by(self, failed: set[tuple[str, ...]]) -> list[tuple[str, ...]]:
+        """The failed upstream tasks that keep this one from running: any of them, but for a
+        report only all of its items (its page shows the items that did run and names
+        those that did not)."""
+        upstream = self.upstream_keys()
+        blocked = [k for k in upstream if k in failed]
+        if self.kind == "report" and len(blocked) < len(upstream):
+            return []
+        return blocked
+
     def key(self) -> tuple[str, ...]:
         if self.kind == "prepare":
             return ("prepare", self.object)
@@ -241,7 +251,7 @@ def run_waves(waves: list[list[Task]], ctx: RunContext, reports_dir: Path, force
         for wave in waves:
             runnable = []
             for task in wave:
-                blocked = [k for k in task.upstream_keys() if k in failed]
+                blocked = task.blocked_by(failed)
                 if blocked:
                     failed.add(task.key())
                     results.append(TaskResult(task, "skipped", 0, 0.0, 0.0,

@@ -100,3 +100,24 @@ def test_batch_options_are_frozen_dataclass_fields() -> None:
 
     names = {f.name for f in dataclasses.fields(Batch)}
     assert {"objects", "hands", "intents", "executor", "address", "jobs"} <= names
+
+
+def test_a_report_shows_the_items_that_ran_when_another_failed(tmp_path: Path, capsys) -> None:
+    """A mesh with a spec for one of the two intents: the other intent's contact fails and its
+    item is skipped, but the object's report is built from the item that ran (and says the
+    other was not run); the batch still exits 1."""
+    mesh = Path(__file__).parent.parent / "objects" / "mug" / "mesh.obj"
+    (tmp_path / "kettle.obj").write_bytes(mesh.read_bytes())
+    (tmp_path / "kettle.use.json").write_bytes((mesh.parent / "use.json").read_bytes())
+    runs, reports = tmp_path / "runs", tmp_path / "reports"
+    args = ["batch", str(tmp_path / "kettle.obj"), "--hands", "barrett", "--intents", "use", "handoff",
+            "--jobs", "2", "--runs-dir", str(runs), "--reports-dir", str(reports), "--params", str(SMALL)]
+    assert main(args) == 1
+    capsys.readouterr()
+    with open(runs / "batch_summary.csv") as handle:
+        status = {(r["task"], r["intent"]): r["status"] for r in csv.DictReader(handle)}
+    assert status[("contact", "handoff")] == "failed" and status[("item", "handoff")] == "skipped"
+    assert status[("item", "use")] == "ran" and status[("report", "")] == "ran"
+    page = (reports / "kettle" / "index.html").read_text()
+    assert 'id="barrett-use"' in page and "use_rank01" in page
+    assert 'id="barrett-handoff"' in page and "not run" in page.split('id="barrett-handoff"')[1][:200]
