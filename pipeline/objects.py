@@ -119,8 +119,8 @@ def load_mesh(path: Path, scale: float = 1.0) -> tuple[trimesh.Trimesh, list[str
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         if not meshes:
-            raise MeshError(f"{path}: is empty (the file holds no triangle mesh); export the object's "
-                            "surface as triangles")
+            raise MeshError(f"{path}: holds no triangle mesh (the file is empty or not a valid .{suffix}); "
+                            "export the object's surface as triangles")
         if len(meshes) > 1:
             warnings.append(f"{path.name}: {len(meshes)} meshes in the file were merged into one object")
         mesh = trimesh.util.concatenate(meshes)
@@ -165,11 +165,11 @@ def check_mesh(mesh: trimesh.Trimesh, path: Path, params: PrepareParams) -> tupl
     if extent > params.max_extent_m or extent < params.min_extent_m:
         size = "larger" if extent > params.max_extent_m else "smaller"
         limit = params.max_extent_m if extent > params.max_extent_m else params.min_extent_m
-        units = " (0.001 if the file is in millimetres)" if extent > params.max_extent_m else ""
         raise MeshError(
             f"{path}: largest extent is {extent:.4g} m after --scale {params.scale:g}, {size} than "
             f"{limit:g} m, implausible for a hand-held object; if the file is not in metres, pass "
-            f"{_scale_hint(extent, params)}{units}, e.g. --scale 0.001 for millimetres")
+            f"{_scale_hint(extent, params)} (the power of ten that makes it about 10 cm across; "
+            f"--scale 0.001 reads millimetres)")
 
     # Merge duplicated vertices (STL stores each triangle on its own), drop zero-area and
     # repeated triangles: these break edge connectivity, hence watertightness and the SDF sign.

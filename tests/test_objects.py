@@ -119,7 +119,10 @@ def test_missing_file_and_unknown_format(tmp_path):
 def test_empty_mesh(tmp_path):
     path = tmp_path / "empty.obj"
     path.write_text("# nothing here\n")
-    assert "is empty" in refused(tmp_path, path)
+    assert "holds no triangle mesh" in refused(tmp_path, path)
+    garbage = tmp_path / "garbage.stl"
+    garbage.write_text("not a mesh at all\n")
+    assert "holds no triangle mesh (the file is empty or not a valid .stl)" in refused(tmp_path, garbage)
     only_points = write_obj(tmp_path / "points.obj", np.eye(3), np.zeros((0, 3), int))
     assert "is empty" in refused(tmp_path, only_points)
 
