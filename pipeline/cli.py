@@ -314,7 +314,7 @@ class Status:
     common: CommonArgs = Common()
 
     def __call__(self) -> None:
-        from pipeline.make import state_of
+        from pipeline.make import graph_state
         from pipeline.stages import contact_stage, item_stages, prepare_stage, prepared_objects
 
         ctx = self.common.context()
@@ -322,7 +322,8 @@ class Status:
         if not objects:
             print(f"no prepared objects in {ctx.runs_dir}")
             return
-        seen = set()
+        seen: set = set()
+        known: dict = {}
         for name in objects:
             try:
                 prepare_stage(ctx, name)
@@ -350,7 +351,9 @@ class Status:
                         if stage.folder in seen:
                             continue
                         seen.add(stage.folder)
-                        print(f"{state_of(stage).value:<10} {stage.name:<9} {stage.label}")
+                        state, inherited = graph_state(stage, known)
+                        note = " (after a stale stage upstream)" if inherited else ""
+                        print(f"{state.value:<10} {stage.name:<9} {stage.label}{note}")
 
 
 def _report(*results) -> None:

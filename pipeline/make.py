@@ -172,6 +172,28 @@ def state_of(stage: Stage, input_hash: str | None = None) -> State:
     return State.UP_TO_DATE
 
 
+def graph_state(stage: Stage, known: dict[Path, tuple[State, bool]] | None = None) -> tuple[State, bool]:
+    """:func:`state_of` read through the graph, as ``make -n`` reads it: a stage that is up
+    to date itself but has a stale or missing stage upstream is stale too (a run rebuilds
+    that one first, and reruns this one if the rebuilt output differs).
+
+    Args:
+        stage: the stage to look at.
+        known: states found so far, by stage folder (shared across calls, so a stage
+            upstream of many is hashed once).
+
+    Returns:
+        The state, and whether it is stale only because of a stage upstream.
+    """
+    known = {} if known is None else known
+    if stage.folder not in known:
+        state = state_of(stage)
+        inherited = state is State.UP_TO_DATE and any(
+            graph_state(up, known)[0] is not State.UP_TO_DATE for up in stage.upstream)
+        known[stage.folder] = (State.STALE, True) if inherited else (state, False)
+    return known[stage.folder]
+
+
 def _package_versions() -> dict[str, str]:
     versions = {}
     for name in _PACKAGES:

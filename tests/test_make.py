@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import StageError
-from pipeline.make import MANIFEST, Stage, State, run_graph, run_stage, state_of
+from pipeline.make import MANIFEST, Stage, State, graph_state, run_graph, run_stage, state_of
 
 
 class Counter:
@@ -60,6 +60,20 @@ def test_changing_a_parameter_reruns_only_that_stage_and_its_dependents(tmp_path
 
     results = run_graph(chain(tmp_path, counter, scale=2.0, top_k=5))
     assert [r.ran for r in results] == [True, False], "same first output, second stays up to date"
+
+
+def test_status_reads_a_stage_after_a_stale_one_as_stale(tmp_path: Path) -> None:
+    """As `make -n` lists it: the second stage is up to date itself, but a run rebuilds the
+    first before deciding on it. The run may then skip it (the first's output unchanged)."""
+    counter = Counter()
+    run_graph(chain(tmp_path, counter))
+    first, second = chain(tmp_path, counter, scale=2.0)
+    assert state_of(second) is State.UP_TO_DATE
+    known: dict = {}
+    assert graph_state(second, known) == (State.STALE, True)
+    assert known[first.folder] == (State.STALE, False)
+    run_graph([second])
+    assert graph_state(second) == (State.UP_TO_DATE, False) == graph_state(first)
 
 
 def test_changed_upstream_output_reruns_downstream(tmp_path: Path) -> None:
