@@ -630,7 +630,7 @@ def _build_spec(card: HandCard, log_level: int = logging.INFO) -> mujoco.MjSpec:
     body_names = _names(spec.bodies)
     palm = spec.body(card.palm_body)
     if palm is None:
-        raise UnknownNameError("palm body", card.palm_body, body_names, where)
+        raise UnknownNameError("palm body", card.palm_body, body_names, f"{where} ({card.path} palm_body)")
     account = _reroot_palm(spec, card, palm)
     if spec.keys:
         # A keyframe's qpos no longer fits once the palm gets its free joint; the pipeline
