@@ -808,10 +808,12 @@ def evaluate_main(objects: Sequence[str] = (), hands: Sequence[str] = ("human20"
 
     Raises:
         UnknownNameError: an object is neither bundled nor prepared under ``runs_dir/spec``.
-        InputError: no objects, hands or intents.
+        InputError: no objects, hands or intents, or a ``retarget_to`` hand shares too few
+            finger roles with ``demo_hand``.
     """
     from pipeline.objects import bundled_objects
     from pipeline.params import Params
+    from pipeline.retarget import shared_roles
     from pipeline.stages import load_hand_cached, prepared_objects
 
     params = Params() if params is None else params
@@ -820,6 +822,8 @@ def evaluate_main(objects: Sequence[str] = (), hands: Sequence[str] = ("human20"
         raise InputError("contactgrasp eval needs at least one object, hand and intent "
                          f"(got objects {list(setup_objects)}, hands {list(hands)}, intents {list(intents)})")
     hand_names = tuple(load_hand_cached(h).name for h in hands)
+    for target in retarget_to:  # refused now, not after the runs
+        shared_roles(load_hand_cached(demo_hand), load_hand_cached(target))
     setup = EvalSetup(objects=setup_objects, hands=tuple(hands), intents=tuple(intents),
                       demo_hand=demo_hand, retarget_to=tuple(retarget_to), runs_dir=Path(runs_dir),
                       params=params, eval_params=eval_params, seed=seed, workers=workers)

@@ -71,6 +71,23 @@ def finger_roles(hand: Any) -> dict[str, str]:
     return roles
 
 
+def shared_roles(source_hand: Any, target_hand: Any) -> list[str]:
+    """The finger roles (of ``RETARGET_ROLES``) both hands have, in that order.
+
+    Raises:
+        InputError: they share fewer than two, too few to retarget a grasp.
+    """
+    source_roles, target_roles = finger_roles(source_hand), finger_roles(target_hand)
+    roles = [r for r in RETARGET_ROLES if r in source_roles and r in target_roles]
+    if len(roles) < 2:
+        raise InputError(
+            f"cannot retarget {source_hand.name} to {target_hand.name}: fingers with a shared role "
+            f"(thumb, index, middle, ring) are {name_list(roles)}; the hands' fingers are "
+            f"{name_list(source_hand.finger_bodies)} and {name_list(target_hand.finger_bodies)}; "
+            "name fingers th/ff/mf/rf (or thumb/index/middle/ring) in the cards")
+    return roles
+
+
 def finger_chain(hand: Any, finger: str) -> FingerChain:
     """The chain of ``finger``: body origins from the knuckle, then its fingertip site.
 
@@ -173,14 +190,8 @@ def retarget_grasp(source_hand: Any, source: GraspSet, index: int, target_hand: 
     Raises:
         InputError: the hands share fewer than two finger roles.
     """
+    roles = shared_roles(source_hand, target_hand)
     source_roles, target_roles = finger_roles(source_hand), finger_roles(target_hand)
-    roles = [r for r in RETARGET_ROLES if r in source_roles and r in target_roles]
-    if len(roles) < 2:
-        raise InputError(
-            f"cannot retarget {source_hand.name} to {target_hand.name}: fingers with a shared role "
-            f"(thumb, index, middle, ring) are {name_list(roles)}; the hands' fingers are "
-            f"{name_list(source_hand.finger_bodies)} and {name_list(target_hand.finger_bodies)}; "
-            "name fingers th/ff/mf/rf (or thumb/index/middle/ring) in the cards")
     source_chains = {r: finger_chain(source_hand, source_roles[r]) for r in roles}
     target_chains = {r: finger_chain(target_hand, target_roles[r]) for r in roles}
 

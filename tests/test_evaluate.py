@@ -233,6 +233,18 @@ def test_eval_command_line_parses_scale_and_bounds():
     assert command.runs_dir == Path("runs/eval") and command.out == Path("reports/paper_tables")
 
 
+def test_eval_refuses_a_retargeting_target_before_running_anything(tmp_path):
+    """Barrett's fingers take no human finger role: the retargeting rows cannot be made, and
+    eval says so at once instead of after every spec and demo run (minutes)."""
+    from pipeline.cli import main
+
+    runs = tmp_path / "eval"
+    code = main(["eval", "mug", "--hands", "barrett", "--intents", "use", "--retarget-to", "barrett",
+                 "--runs-dir", str(runs), "--out", str(tmp_path / "tables")])
+    assert code == 2
+    assert not runs.exists() and not list(tmp_path.glob("tables*"))
+
+
 # --- L_grasp, the optimizer's contact term, on hand-made maps -------------------------
 
 
