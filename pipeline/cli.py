@@ -244,7 +244,8 @@ class Run:
 class Report:
     """Build the HTML and CSV reports of objects already run (default: every object in --runs-dir)."""
 
-    objects: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="OBJECT")] = ()
+    objects: Annotated[tyro.conf.Positional[tuple[str, ...]],
+                       tyro.conf.arg(metavar="OBJECT", help_behavior_hint="(default: every object in --runs-dir)")] = ()
     """Objects to report."""
     hands: tuple[str, ...] = DEFAULT_HANDS
     """Hands to include where they have runs."""
@@ -273,24 +274,25 @@ class Report:
 class Batch:
     """Run the stage graph of every object x hand x intent, locally or on Ray; failures do not stop it."""
 
-    objects: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="OBJECT")] = ()
-    """Object names or mesh files (default: the bundled objects)."""
+    objects: Annotated[tyro.conf.Positional[tuple[str, ...]],
+                       tyro.conf.arg(metavar="OBJECT", help_behavior_hint="(default: the bundled objects)")] = ()
+    """Object names or mesh files."""
     hands: tuple[str, ...] = DEFAULT_HANDS
     """Hands (names or card paths)."""
     intents: tuple[str, ...] = DEFAULT_INTENTS
     """Intents."""
     executor: Literal["local", "ray"] = "local"
     """local: a process pool on this machine; ray: Ray tasks (pip install .[ray])."""
-    address: str | None = None
-    """Ray cluster address (default: start a local Ray)."""
+    address: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: start a local Ray)")] = None
+    """Ray cluster address."""
     jobs: int = 1
     """Items run at the same time (processes or Ray tasks)."""
     reports_dir: Path = Path("reports")
     """Where the reports go."""
     no_report: bool = False
     """Skip the reports."""
-    summary: Path | None = None
-    """Batch summary CSV (default: RUNS_DIR/batch_summary.csv)."""
+    summary: Annotated[Path | None, tyro.conf.arg(help_behavior_hint="(default: RUNS_DIR/batch_summary.csv)")] = None
+    """Batch summary CSV."""
     common: CommonArgs = Common()
 
     def __call__(self) -> None:
@@ -305,8 +307,10 @@ class Batch:
 class Status:
     """Show which stages are up to date, stale or missing (like `make -n`)."""
 
-    objects: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="OBJECT")] = ()
-    """Objects (default: every prepared object in --runs-dir)."""
+    objects: Annotated[tyro.conf.Positional[tuple[str, ...]],
+                       tyro.conf.arg(metavar="OBJECT",
+                                     help_behavior_hint="(default: every prepared object in --runs-dir)")] = ()
+    """Objects."""
     hands: tuple[str, ...] = DEFAULT_HANDS
     """Hands."""
     intents: tuple[str, ...] = DEFAULT_INTENTS
@@ -315,7 +319,12 @@ class Status:
 
     def __call__(self) -> None:
         from pipeline.make import graph_state
-        from pipeline.stages import contact_stage, item_stages, prepare_stage, prepared_objects
+        from pipeline.stages import (
+            contact_stage,
+            item_stages,
+            prepare_stage,
+            prepared_objects,
+        )
 
         ctx = self.common.context()
         objects = list(self.objects) or prepared_objects(ctx)

@@ -866,8 +866,9 @@ def invocation() -> str:
 class Eval:
     """Reproduce the paper's Table I (top-1 L_grasp) and Table II (rank of the correct grasp)."""
 
-    objects: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="OBJECT")] = ()
-    """Objects to evaluate (default: every bundled object)."""
+    objects: Annotated[tyro.conf.Positional[tuple[str, ...]],
+                       tyro.conf.arg(metavar="OBJECT", help_behavior_hint="(default: every bundled object)")] = ()
+    """Objects to evaluate."""
     hands: tuple[str, ...] = ("human20", "allegro", "barrett")
     """Hands of the tables (names or card paths)."""
     intents: tuple[str, ...] = ("use", "handoff")

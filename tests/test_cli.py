@@ -126,7 +126,7 @@ def test_own_object_path_with_one_intent_ends_in_a_report_and_a_clean_exit(tmp_p
              ["sample", "my_cup", "--hand", "barrett", "--workers", "2", "--force"]]
     for step in steps:
         result = subprocess.run([sys.executable, "-m", "pipeline.cli", *step, "--runs-dir", str(runs)],
-                                capture_output=True, text=True)
+                                capture_output=True, text=True, check=False)
         assert result.returncode == 0, result.stderr
         problems = [line for line in result.stderr.splitlines() if not line.startswith(("INFO ", "WARNING "))]
         assert problems == [], result.stderr
@@ -136,7 +136,7 @@ def test_own_object_path_with_one_intent_ends_in_a_report_and_a_clean_exit(tmp_p
     # status names the missing map once, not as an error per hand, and still lists the use
     # intent's stages (stale: the sample reran at full size, and status reads the defaults).
     result = subprocess.run([sys.executable, "-m", "pipeline.cli", "status", "my_cup", "--runs-dir", str(runs)],
-                            capture_output=True, text=True)
+                            capture_output=True, text=True, check=False)
     lines = result.stdout.splitlines()
     assert result.returncode == 0 and not any(line.startswith("error") for line in lines), result.stdout
     assert [line.split(":")[0] for line in lines if "handoff" in line] == ["missing    contact   my_cup / handoff"]

@@ -8,7 +8,15 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import StageError
-from pipeline.make import MANIFEST, Stage, State, graph_state, run_graph, run_stage, state_of
+from pipeline.make import (
+    MANIFEST,
+    Stage,
+    State,
+    graph_state,
+    run_graph,
+    run_stage,
+    state_of,
+)
 
 
 class Counter:
