@@ -254,10 +254,10 @@ def demo_values(path: Path, points: np.ndarray, params: ContactParams) -> tuple[
 
     from pipeline.geometry import nearest_part, update_kinematics
     from pipeline.grasps import read_grasp_json
-    from pipeline.hands import load_hand
+    from pipeline.hands import load_hand, record_hand
 
     record = read_grasp_json(path)
-    hand = load_hand(record["hand"])
+    hand = load_hand(record_hand(record, path))
     joints = record["joints"]
     if not isinstance(joints, dict):
         raise InputError(f"grasp file {path}: 'joints' must map joint names to angles (radians)")

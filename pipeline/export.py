@@ -69,13 +69,14 @@ def euler_sxyz_to_quat(euler: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- JSON
 
 
-def export_grasp_json(grasps: GraspSet, index: int, path: Path, rank: int | None = None) -> None:
+def export_grasp_json(grasps: GraspSet, index: int, path: Path, rank: int | None = None,
+                      hand_card: Path | None = None) -> None:
     """Writes grasp ``index`` of ``grasps`` as one JSON record (atomic).
 
-    The record is :meth:`GraspSet.record` plus ``rank`` (1 = best) and ``grasp_id`` (row
-    in D) when known.
+    The record is :meth:`GraspSet.record` (with ``hand_card``, see there) plus ``rank``
+    (1 = best) and ``grasp_id`` (row in D) when known.
     """
-    record = grasps.record(index)
+    record = grasps.record(index, hand_card)
     if rank is not None:
         record["rank"] = int(rank)
     if "grasp_id" in grasps.extra:

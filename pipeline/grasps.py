@@ -8,6 +8,8 @@ A single grasp as JSON::
      "joints": {"ffj0": 0.1, ...},
      "dofs": {...},
      "scores": {"residual": 0.0, "l_grasp": 0.0, "contact_energy": 0.0}}
+
+A hand that is not bundled (loaded from a card) adds ``"hand_card": "/abs/path/card.toml"``.
 """
 
 from __future__ import annotations
@@ -81,9 +83,11 @@ class GraspSet:
             extra={k: v[index] for k, v in self.extra.items()},
         )
 
-    def record(self, i: int) -> dict[str, Any]:
-        """Grasp ``i`` as the JSON-ready record shown in the module docstring."""
-        return {
+    def record(self, i: int, hand_card: str | Path | None = None) -> dict[str, Any]:
+        """Grasp ``i`` as the JSON-ready record shown in the module docstring; with
+        ``hand_card`` (the card of a hand that is not bundled, whose name alone does not
+        find it) also ``"hand_card"``, so the file loads as a demonstration anywhere."""
+        record = {
             "hand": self.hand,
             "object": self.object,
             "intent": self.intent,
@@ -92,6 +96,9 @@ class GraspSet:
             "dofs": dict(zip(self.dof_names, self.dofs[i].tolist())),
             "scores": {k: float(v[i]) for k, v in self.scores.items()},
         }
+        if hand_card is not None:
+            record["hand_card"] = str(Path(hand_card).resolve())
+        return record
 
     @classmethod
     def from_records(cls, records: list[dict[str, Any]]) -> "GraspSet":

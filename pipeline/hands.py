@@ -1030,6 +1030,33 @@ def load_hand(name_or_card: str | Path) -> Hand:
     raise UnknownNameError("hand", key, bundled, "mjcf_hands/ (or pass a path to a card.toml)")
 
 
+def record_card(hand: Hand) -> Path | None:
+    """The ``"hand_card"`` a grasp record of ``hand`` carries: None for a bundled hand (its
+    name finds it), else its card's path."""
+    bundled = bundled_hands().get(hand.name)
+    return None if bundled is not None and bundled.resolve() == Path(hand.card.path).resolve() else hand.card.path
+
+
+def record_hand(record: dict, path: Path | str) -> str:
+    """What :func:`load_hand` takes for the hand of a grasp ``record`` read from ``path``: a
+    bundled name as it is, else the record's ``"hand_card"`` (relative to the file's folder
+    when not absolute), else the ``"hand"`` entry itself where it is a card's path.
+
+    Raises:
+        UnknownNameError: the hand is neither bundled nor given by a card.
+    """
+    name = str(record["hand"])
+    card = record.get("hand_card")
+    if name in bundled_hands() or not card:
+        if name in bundled_hands() or name.endswith(".toml"):
+            return name
+        raise UnknownNameError("hand", name, bundled_hands(),
+                               f"grasp file {path} (a hand loaded from a card needs \"hand_card\": "
+                               f"\"path/to/card.toml\" in the file, as rank and report write it)")
+    card_path = Path(card)
+    return str(card_path if card_path.is_absolute() else (Path(path).parent / card_path).resolve())
+
+
 def list_hands(extra_cards: tuple[str | Path, ...] | list[str | Path] = ()) -> list[HandInfo]:
     """Every bundled hand, then each extra card, as :class:`HandInfo` lines."""
     infos = [Hand(read_card(p)).info(bundled=True) for p in bundled_hands().values()]

@@ -70,7 +70,8 @@ def ranks_of(values: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def rank_grasps(optimized: GraspSet, out_dir: Path, params: RankParams) -> None:
+def rank_grasps(optimized: GraspSet, out_dir: Path, params: RankParams,
+                hand_card: Path | None = None) -> None:
     """Sorts the optimized grasps by residual and writes ranked.csv, grasps.npz and top/.
 
     Args:
@@ -79,6 +80,8 @@ def rank_grasps(optimized: GraspSet, out_dir: Path, params: RankParams) -> None:
             ``grasp_id`` i unless the set already carries a ``grasp_id`` extra.
         out_dir: the (temporary) stage folder to write into.
         params: ``top_k`` = how many of the best grasps get their own JSON file.
+        hand_card: the card of a hand that is not bundled, written into those files
+            (``pipeline.hands.record_card``) so that they load as demonstrations.
 
     Raises:
         StageError: the set is empty or lacks a required score.
@@ -100,7 +103,7 @@ def rank_grasps(optimized: GraspSet, out_dir: Path, params: RankParams) -> None:
     top_k = min(params.top_k, len(ranked))
     top_files = [f"top/grasp_{i:03d}.json" for i in range(top_k)]
     for i, name in enumerate(top_files):
-        record = ranked.record(i)
+        record = ranked.record(i, hand_card)
         record["rank"] = i + 1
         record["grasp_id"] = int(ranked.extra["grasp_id"][i])
         write_grasp_json(out_dir / name, record)

@@ -164,8 +164,12 @@ def demo_contact_map(obj: Any, hand: Any, qpos: np.ndarray, params: ContactParam
                      seed: int = 0) -> Any:
     """The real ``contact --demo`` map of the grasp ``qpos`` (nq,) of ``hand`` on ``obj``
     (the grasp goes through a grasp JSON as a user's demonstration would)."""
+    from pipeline.hands import record_card
+
     adr = hand.palm_qpos_adr
-    record = {"hand": hand.name, "object": obj.name, "intent": "demo",
+    card = record_card(hand)
+    record = {"hand": hand.name, **({"hand_card": str(card)} if card is not None else {}),
+              "object": obj.name, "intent": "demo",
               "palm": {"pos": qpos[adr:adr + 3].tolist(), "quat": qpos[adr + 3:adr + 7].tolist()},
               "joints": {name: float(v) for name, v in zip(hand.joint_names, qpos[hand.joint_qpos_adr])}}
     with tempfile.TemporaryDirectory() as folder:

@@ -433,6 +433,7 @@ def build_object_report(runs_dir: Path, name: str, out_dir: Path, hands: list[st
         StageError: the object is not prepared, or an upstream file is inconsistent.
     """
     from pipeline import export
+    from pipeline.hands import record_card
     from pipeline.objects import PreparedObject
 
     runs_dir, out_dir = Path(runs_dir), Path(out_dir)
@@ -481,6 +482,7 @@ def build_object_report(runs_dir: Path, name: str, out_dir: Path, hands: list[st
     gl = plan.run()
 
     # Contacts counted by the renderer, exports and the copies of the stage tables.
+    cards = {hand_name: record_card(hand) for hand_name, _, hand in hand_pairs}
     for section in hand_sections:
         for block in section["intents"]:
             if block.get("run") is None:
@@ -498,7 +500,8 @@ def build_object_report(runs_dir: Path, name: str, out_dir: Path, hands: list[st
                                                       f"{base}/summary.csv")
             for item in block["top"]:
                 item["json"] = f"exports/{_safe(run.hand)}/{_safe(run.intent)}/grasp_{item['rank'] - 1:03d}.json"
-                export.export_grasp_json(run.ranked, item["rank"] - 1, out_dir / item["json"], rank=item["rank"])
+                export.export_grasp_json(run.ranked, item["rank"] - 1, out_dir / item["json"], rank=item["rank"],
+                                         hand_card=cards[run.hand])
     exports = _write_exports(out_dir, obj, runs, hand_pairs, params)
 
     rows = _csv_rows(name, hand_sections)

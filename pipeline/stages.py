@@ -174,8 +174,9 @@ def contact_stage(ctx: RunContext, name: str, intent: str, source: str | None = 
     files = {source: path}
     if source == "demo":
         from pipeline.grasps import read_grasp_json
+        from pipeline.hands import record_hand
 
-        demo_hand = load_hand_cached(read_grasp_json(path)["hand"])
+        demo_hand = load_hand_cached(record_hand(read_grasp_json(path), path))
         files.update(hand_files(demo_hand))
 
     def build(out: Path) -> None:
@@ -257,19 +258,23 @@ def optimize_stage(ctx: RunContext, name: str, hand_name: str, intent: str) -> S
 
 
 def rank_stage(ctx: RunContext, name: str, hand_name: str, intent: str) -> Stage:
+    from pipeline.hands import record_card
+
     optimize = optimize_stage(ctx, name, hand_name, intent)
     folder = optimize.folder.parent / "rank"
     params = ctx.params.rank
+    card = record_card(load_hand_cached(hand_name))
 
     def build(out: Path) -> None:
         from pipeline.grasps import GraspSet
         from pipeline.rank import rank_grasps
 
-        rank_grasps(GraspSet.load(optimize.folder / "grasps.npz"), out, params)
+        rank_grasps(GraspSet.load(optimize.folder / "grasps.npz"), out, params, hand_card=card)
 
     return Stage(
         name="rank", label=optimize.label, folder=folder, build=build, upstream=[optimize],
-        params=section_dict(params), code=_CODE["rank"])
+        params=section_dict(params), code=_CODE["rank"],
+        extra={"hand_card": str(card)} if card is not None else {})
 
 
 def shake_stage(ctx: RunContext, name: str, hand_name: str, intent: str) -> Stage:

@@ -14,7 +14,17 @@ import numpy as np
 import pytest
 
 from pipeline.errors import HandCardError, UnknownNameError
-from pipeline.hands import BUNDLED_DIR, FREE_JOINT, Hand, bundled_hands, list_hands, load_hand, read_card
+from pipeline.hands import (
+    BUNDLED_DIR,
+    FREE_JOINT,
+    Hand,
+    bundled_hands,
+    list_hands,
+    load_hand,
+    read_card,
+    record_card,
+    record_hand,
+)
 from shared_data import MENAGERIE_ALLEGRO_XML
 
 FIXTURE_CARD = Path(__file__).parent / "fixtures" / "menagerie_allegro" / "card.toml"
@@ -113,6 +123,21 @@ def _kinematics(hand: Hand, dofs: np.ndarray, palm_pos=(0.0, 0.0, 0.0), palm_qua
     data.qpos[:] = hand.qpos(np.asarray(palm_pos), np.asarray(palm_quat), hand.joints_from_dofs(dofs))
     mujoco.mj_kinematics(hand.model, data)
     return data
+
+
+def test_a_grasp_record_finds_its_hand_by_name_or_by_its_card(tmp_path):
+    """A bundled hand's record carries no card and loads by name; any other hand's record
+    names its card, absolute or relative to the file; without one the error says to add it."""
+    allegro = load_hand("allegro")
+    assert record_card(allegro) is None
+    assert record_hand({"hand": "allegro"}, tmp_path / "g.json") == "allegro"
+    card = tmp_path / "hands" / "my_hand" / "card.toml"
+    assert record_hand({"hand": "my_hand", "hand_card": "hands/my_hand/card.toml"},
+                       tmp_path / "g.json") == str(card.resolve())
+    assert record_hand({"hand": "my_hand", "hand_card": str(card)}, tmp_path / "sub" / "g.json") == str(card)
+    assert record_hand({"hand": "cards/my_hand.toml"}, tmp_path / "g.json") == "cards/my_hand.toml"
+    with pytest.raises(UnknownNameError, match=r"unknown hand 'my_hand' in grasp file .*g\.json .*hand_card"):
+        record_hand({"hand": "my_hand"}, tmp_path / "g.json")
 
 
 def test_every_bundled_hand_is_in_the_paper_table():
@@ -613,6 +638,27 @@ def test_menagerie_hand_runs_the_whole_pipeline(tmp_path, capsys):
     assert optimized.joints.shape[1] == 16 and len(optimized) > 0
     summary = (stage_dir / "use" / "shake" / "summary.csv").read_text().strip().splitlines()
     assert len(summary) == 1 + 2  # header + one row per top-2 grasp, tested in physics
+
+    # Its top grasp file, moved anywhere, is a demonstration: the record names its card,
+    # which the hand's name alone would not find.
+    record = json.loads((stage_dir / "use" / "rank" / "top" / "grasp_000.json").read_text())
+    assert Path(record["hand_card"]) == FIXTURE_CARD.resolve()
+    demo = tmp_path / "elsewhere" / "demo.json"
+    demo.parent.mkdir()
+    demo.write_text(json.dumps(record))
+    code = main(["contact", "mug", "--intent", "demo", "--demo", str(demo), "--runs-dir", str(runs),
+                 "--set", "contact.n_points=512"])
+    assert code == 0, capsys.readouterr().err
+    from pipeline.contact import ContactMap
+
+    demo_map = ContactMap.load(runs / "mug" / "contact" / "demo" / "contact_map.npz")
+    assert demo_map.attractive.any() and "menagerie_allegro" in demo_map.source
+    del record["hand_card"]
+    demo.write_text(json.dumps(record))
+    capsys.readouterr()
+    code = main(["contact", "mug", "--intent", "demo2", "--demo", str(demo), "--runs-dir", str(runs)])
+    err = capsys.readouterr().err
+    assert code == 2 and "unknown hand 'menagerie_allegro'" in err and '"hand_card"' in err, err
 
 
 @has_menagerie
