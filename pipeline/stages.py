@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import StageError, UnknownNameError
+from pipeline.errors import ContactGraspError, StageError, UnknownNameError
 from pipeline.make import Stage
 from pipeline.params import Params, section_dict
+
+log = logging.getLogger("contactgrasp.stages")
 
 STAGE_NAMES = ("prepare", "contact", "sample", "optimize", "rank", "shake", "report")
 CONTACT_SOURCES = ("spec", "contactdb", "demo")
@@ -313,13 +316,39 @@ def item_stages(ctx: RunContext, name: str, hand_name: str, intent: str) -> list
 # --- report --------------------------------------------------------------------------------
 
 
+def card_hands_with_runs(ctx: RunContext, name: str) -> list[str]:
+    """The cards (paths) of the hands loaded from a card that have a rank stage under
+    object ``name``, as its manifest records them, where the card is still there."""
+    cards = []
+    for manifest in sorted(object_folder(ctx, name).glob("*/*/rank/manifest.json")):
+        try:
+            card = json.loads(manifest.read_text())["inputs"]["extra"].get("hand_card")
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
+            continue
+        if card and Path(card).is_file():
+            cards.append(card)
+    return list(dict.fromkeys(cards))
+
+
 def report_stage(ctx: RunContext, reports_dir: Path, name: str, hands: list[str],
                  intents: list[str]) -> Stage:
     """The report of object ``name``: reports/<object>/, over every hand x intent that has run.
 
+    ``hands`` are the bundled or card hands asked for; a hand loaded from a card that has
+    runs here (:func:`card_hands_with_runs`) is added, so rebuilding the report keeps it.
     Hands and intents without a rank folder are left out of the page (it says so); a
     missing shake folder is shown as "not run".
     """
+    asked = {load_hand_cached(hand).name for hand in hands}
+    for card in card_hands_with_runs(ctx, name):
+        try:
+            found = load_hand_cached(card).name
+        except ContactGraspError as error:  # a card edited since its runs: report the rest
+            log.warning("report %s: leaving out the runs of the hand card %s: %s", name, card, error)
+            continue
+        if found not in asked:
+            hands = [*hands, card]
+            asked.add(found)
     prepare = prepare_stage(ctx, name)
     upstream: list[Stage] = [prepare]
     files: dict[str, Path] = {}

@@ -618,7 +618,8 @@ def test_hands_command_lists_the_outside_card_as_json(capsys):
 @pytest.mark.slow
 @has_menagerie
 def test_menagerie_hand_runs_the_whole_pipeline(tmp_path, capsys):
-    """`contactgrasp run mug --hand <Menagerie card>`: every stage, down to the shake test."""
+    """`contactgrasp run mug --hand <Menagerie card>`: every stage, down to the shake test;
+    then `report` keeps the hand without being told its card, and its grasp file is a demo."""
     import importlib.util
 
     from pipeline.cli import main
@@ -638,6 +639,12 @@ def test_menagerie_hand_runs_the_whole_pipeline(tmp_path, capsys):
     assert optimized.joints.shape[1] == 16 and len(optimized) > 0
     summary = (stage_dir / "use" / "shake" / "summary.csv").read_text().strip().splitlines()
     assert len(summary) == 1 + 2  # header + one row per top-2 grasp, tested in physics
+
+    # The report, rebuilt without naming the card, still shows the card hand's runs.
+    code = main(["report", "mug", "--runs-dir", str(runs), "--reports-dir", str(tmp_path / "reports"),
+                 "--set", "report.top_k=1"])
+    assert code == 0, capsys.readouterr().err
+    assert 'id="menagerie_allegro-use"' in (tmp_path / "reports" / "mug" / "index.html").read_text()
 
     # Its top grasp file, moved anywhere, is a demonstration: the record names its card,
     # which the hand's name alone would not find.
