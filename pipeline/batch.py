@@ -291,6 +291,8 @@ def run_batch(args: Any) -> list[TaskResult]:
     from pipeline.report import build_index
 
     ctx = args.common.context()
+    if args.jobs < 1:
+        raise InputError(f"--jobs {args.jobs}: give a whole number >= 1 (items run at the same time)")
     objects = list(args.objects) or objects_module.bundled_objects()
     waves = plan(objects, args.hands, args.intents, report=not args.no_report)
     results = run_waves(waves, ctx, args.reports_dir, args.common.force, args.executor, args.jobs,

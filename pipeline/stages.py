@@ -14,7 +14,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import ContactGraspError, StageError, UnknownNameError
+from pipeline.errors import ContactGraspError, InputError, StageError, UnknownNameError
 from pipeline.make import Stage
 from pipeline.params import Params, section_dict
 
@@ -52,6 +52,11 @@ class RunContext:
     params: Params = Params()
     seed: int = 0
     workers: int = 1
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise InputError(f"--workers {self.workers}: give a whole number >= 1 (1: this process alone, "
+                             f"N: it and N - 1 worker processes)")
 
 
 def object_folder(ctx: RunContext, name: str) -> Path:

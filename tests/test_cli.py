@@ -105,6 +105,12 @@ def test_errors_are_one_line_with_a_nonzero_exit(tmp_path: Path, capsys) -> None
     code, _, err = cli("sample", OBJECT, "--hand", "no_such_hand", runs=runs, capsys=capsys)
     assert code == 2 and "no_such_hand" in err and "allegro" in err
 
+    # Worker counts below 1 were taken as 1 without a word.
+    code, _, err = cli("sample", OBJECT, "--hand", "barrett", "--workers", "0", runs=runs, capsys=capsys)
+    assert code == 2 and "--workers 0: give a whole number >= 1" in err and not (runs / OBJECT).exists()
+    code, _, err = cli("batch", OBJECT, "--hands", "barrett", "--jobs", "-1", runs=runs, capsys=capsys)
+    assert code == 2 and "--jobs -1: give a whole number >= 1" in err and not (runs / OBJECT).exists()
+
 
 def test_own_object_path_with_one_intent_ends_in_a_report_and_a_clean_exit(tmp_path: Path) -> None:
     """The README's path for your own mesh (prepare, contact --spec, run) with the one intent
