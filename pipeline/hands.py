@@ -1026,7 +1026,12 @@ def load_hand(name_or_card: str | Path) -> Hand:
     if path.suffix == ".toml" or path.exists() or "/" in key:
         if path.is_dir():
             path = path / "card.toml"
-        return Hand(read_card(path))
+        card = read_card(path)
+        if card.name in bundled and bundled[card.name].resolve() != Path(card.path).resolve():
+            # Runs live under runs/<object>/<hand name>/: the two hands would overwrite each other's.
+            raise _card_error(card.path, f"name '{card.name}' is a bundled hand's",
+                              "give the hand its own name (its runs go to runs/<object>/<name>/)")
+        return Hand(card)
     raise UnknownNameError("hand", key, bundled, "mjcf_hands/ (or pass a path to a card.toml)")
 
 
@@ -1038,23 +1043,23 @@ def record_card(hand: Hand) -> Path | None:
 
 
 def record_hand(record: dict, path: Path | str) -> str:
-    """What :func:`load_hand` takes for the hand of a grasp ``record`` read from ``path``: a
-    bundled name as it is, else the record's ``"hand_card"`` (relative to the file's folder
-    when not absolute), else the ``"hand"`` entry itself where it is a card's path.
+    """What :func:`load_hand` takes for the hand of a grasp ``record`` read from ``path``: the
+    record's ``"hand_card"`` where it has one (relative to the file's folder when not
+    absolute), else its ``"hand"``: a bundled name, or a card's path.
 
     Raises:
         UnknownNameError: the hand is neither bundled nor given by a card.
     """
     name = str(record["hand"])
     card = record.get("hand_card")
-    if name in bundled_hands() or not card:
-        if name in bundled_hands() or name.endswith(".toml"):
-            return name
-        raise UnknownNameError("hand", name, bundled_hands(),
-                               f"grasp file {path} (a hand loaded from a card needs \"hand_card\": "
-                               f"\"path/to/card.toml\" in the file, as rank and report write it)")
-    card_path = Path(card)
-    return str(card_path if card_path.is_absolute() else (Path(path).parent / card_path).resolve())
+    if card:
+        card_path = Path(card)
+        return str(card_path if card_path.is_absolute() else (Path(path).parent / card_path).resolve())
+    if name in bundled_hands() or name.endswith(".toml"):
+        return name
+    raise UnknownNameError("hand", name, bundled_hands(),
+                           f"grasp file {path} (a hand loaded from a card needs \"hand_card\": "
+                           f"\"path/to/card.toml\" in the file, as rank and report write it)")
 
 
 def list_hands(extra_cards: tuple[str | Path, ...] | list[str | Path] = ()) -> list[HandInfo]:

@@ -136,6 +136,7 @@ def test_a_grasp_record_finds_its_hand_by_name_or_by_its_card(tmp_path):
                        tmp_path / "g.json") == str(card.resolve())
     assert record_hand({"hand": "my_hand", "hand_card": str(card)}, tmp_path / "sub" / "g.json") == str(card)
     assert record_hand({"hand": "cards/my_hand.toml"}, tmp_path / "g.json") == "cards/my_hand.toml"
+    assert record_hand({"hand": "allegro", "hand_card": str(card)}, tmp_path / "g.json") == str(card)
     with pytest.raises(UnknownNameError, match=r"unknown hand 'my_hand' in grasp file .*g\.json .*hand_card"):
         record_hand({"hand": "my_hand"}, tmp_path / "g.json")
 
@@ -382,12 +383,29 @@ def test_human20_dimensions_match_graspit():
 # --------------------------------------------------------------------------- cards and listing
 
 
+def _renamed(text: str) -> str:
+    """A bundled card's text under a name of its own (a card may not take a bundled hand's)."""
+    return re.sub(r'^name = "([a-z0-9_]+)"', r'name = "\1_copy"', text, count=1, flags=re.M)
+
+
 def _write_card(tmp_path: Path, text: str, source: Path | None = None) -> Path:
     source = source or bundled_hands()["allegro"]
     card = tmp_path / "card.toml"
     mjcf = (source.parent / read_card(source).mjcf.name).resolve()
-    card.write_text(text.replace('mjcf = "hand.xml"', f'mjcf = "{mjcf}"'))
+    card.write_text(_renamed(text).replace('mjcf = "hand.xml"', f'mjcf = "{mjcf}"'))
     return card
+
+
+def test_a_card_may_not_take_a_bundled_hands_name(tmp_path):
+    """Runs go to runs/<object>/<hand name>/: a copied card that kept the name would share the
+    bundled hand's folders (and its report section) with a different hand."""
+    source = bundled_hands()["allegro"]
+    card = tmp_path / "card.toml"
+    mjcf = (source.parent / read_card(source).mjcf.name).resolve()
+    card.write_text(source.read_text().replace('mjcf = "hand.xml"', f'mjcf = "{mjcf}"'))
+    with pytest.raises(HandCardError, match=r"card.toml: name 'allegro' is a bundled hand's; give the hand its own"):
+        load_hand(card)
+    assert load_hand(source).name == "allegro"  # the bundled card by its path is the bundled hand
 
 
 def test_card_naming_a_missing_site_lists_the_sites(tmp_path):
@@ -426,7 +444,7 @@ def test_card_with_wrong_eigengrasp_width_says_how_many_dofs(tmp_path):
 def test_palm_under_a_jointless_body_or_with_its_own_joint_is_rerooted(tmp_path, caplog):
     """The bundled Allegro, its palm wrapped in a plain body or given a hinge, loads as before."""
     card, mjcf = tmp_path / "card.toml", tmp_path / "hand.xml"
-    card.write_text(bundled_hands()["allegro"].read_text())
+    card.write_text(_renamed(bundled_hands()["allegro"].read_text()))
     xml = (bundled_hands()["allegro"].parent / "hand.xml").read_text()
     reference = load_hand("allegro")
     opening = '<body name="palm" childclass="allegro">'
@@ -556,7 +574,7 @@ def test_wrist_values_for_a_palm_without_wrist_joints_are_refused(tmp_path):
 
 def test_dof_driven_by_a_motor_instead_of_a_servo_is_refused(tmp_path):
     card, mjcf = tmp_path / "card.toml", tmp_path / "hand.xml"
-    card.write_text(bundled_hands()["allegro"].read_text())
+    card.write_text(_renamed(bundled_hands()["allegro"].read_text()))
     xml = (bundled_hands()["allegro"].parent / "hand.xml").read_text()
     mjcf.write_text(xml.replace('<position name="ffa0" joint="ffj0" class="allegro"/>', '<motor name="ffa0" joint="ffj0"/>'))
     with pytest.raises(HandCardError, match="'ffj0' is driven by actuator 'ffa0'.*not a position servo"):
