@@ -385,7 +385,7 @@ def test_human20_dimensions_match_graspit():
 
 def _renamed(text: str) -> str:
     """A bundled card's text under a name of its own (a card may not take a bundled hand's)."""
-    return re.sub(r'^name = "([a-z0-9_]+)"', r'name = "\1_copy"', text, count=1, flags=re.M)
+    return re.sub(r'^name = "([a-z0-9_]+)"', r'name = "\1_copy"', text, count=1, flags=re.MULTILINE)
 
 
 def _write_card(tmp_path: Path, text: str, source: Path | None = None) -> Path:
