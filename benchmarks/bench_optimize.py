@@ -149,6 +149,7 @@ def main() -> None:
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import (
         GraspOptimizer,
+        dense_penetration_mm,
         grasp_qpos,
         optimize_grasps,
         optimize_qpos,
@@ -325,9 +326,12 @@ def main() -> None:
                                    workers=2)
             seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
+            dense = dense_penetration_mm(hand, obj, grasp_qpos(hand, full))  # untimed: a check
             full_rows.append([intent, len(full_D), seconds, len(full_D) / seconds, cpu,
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
+                              f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
+                              f"{100 * np.mean(dense > 2.0):.1f} %",
                               "met" if len(full_D) / seconds >= 50 else "not met"])
 
     decreased = runs[2].scores["l_grasp"] < runs[2].scores["l_grasp_initial"]
@@ -365,8 +369,16 @@ cores for Allegro.
   (start-up included), one contact map per intent:
 
 {markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",
-                 "mean iterations", "L_grasp decreased", "max penetration mm", "goal >= 50 grasps/s"],
+                 "mean iterations", "L_grasp decreased", "max penetration mm",
+                 "dense depth mm: median / p90 / max", "dense depth > 2 mm", "goal >= 50 grasps/s"],
                 full_rows)}
+
+  *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
+  samples at {params.hand_samples_per_cm2:g} per cm^2 inside the object and the contact-map points in use inside a
+  part. *Dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, the
+  object's mesh edges included (`pipeline.optimize.dense_penetration_mm`, which matches
+  MuJoCo's contact depth on a convex object: tests/test_optimize.py): between the sparse
+  samples a part sinks deeper, and the bound does not hold there.
 
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).

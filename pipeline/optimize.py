@@ -409,6 +409,68 @@ def restart_pick(residuals: list[float], depths_mm: list[float], fits: list[tupl
 # Grasp sets <-> configurations
 
 
+def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2: float = 25.0,
+                         seed: int = 0) -> np.ndarray:
+    """Deepest hand-object penetration per grasp from dense surface samples, millimetres
+    (0 where they do not overlap): the larger of the hand's collision-geom surfaces inside
+    the object (exact signed distance) and the object's surface inside a hand part (a
+    corner or edge of the object pressed into a flat part), both sampled
+    ``samples_per_cm2`` per cm^2 (25: about a 2 mm spacing), the object's mesh edges at that
+    spacing too (its vertices included).
+
+    A check of the optimizer's own measure (``GraspResult.penetration_mm``), which looks at
+    ``OptimizeParams.hand_samples_per_cm2`` (0.5) hand samples and the contact-map points in
+    use: between them a part can sink deeper. On a convex object it matches MuJoCo's contact
+    depth against the object's pieces (tests/test_optimize.py).
+
+    Args:
+        hand: a ``pipeline.hands.Hand``.
+        obj: a ``pipeline.objects.PreparedObject`` (its ``mesh`` and ``sdf``).
+        qpos: (M, nq) grasps of ``hand``.
+        samples_per_cm2: sample density on both surfaces.
+        seed: seed of the object-surface sample.
+
+    Returns:
+        (M,) depths, millimetres.
+    """
+    import trimesh
+
+    from pipeline.sample import primitive_surface_points
+
+    geometry = HandGeometry.from_hand(hand, dataclasses.replace(OptimizeParams(), hand_samples_per_cm2=samples_per_cm2))
+    # Primitives sampled with their corners and edges (a palm box's corner sinks first).
+    spacing = 0.01 / np.sqrt(samples_per_cm2)
+    corners = [(k, primitive_surface_points(int(hand.model.geom_type[g]), hand.model.geom_size[g], spacing))
+               for k, g in enumerate(geometry.geom_ids) if hand.model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH]
+    extra_geom = np.concatenate([np.full(len(p), k) for k, p in corners]) if corners else np.zeros(0, int)
+    extra_local = np.concatenate([p for _, p in corners]) if corners else np.zeros((0, 3))
+    mesh = obj.mesh
+    count = max(1, int(np.ceil(mesh.area * 1e4 * samples_per_cm2)))
+    # The mesh's corners and edges too: where a convex object first presses into a part.
+    ends = mesh.vertices[mesh.edges_unique]
+    steps = np.maximum(1, np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / spacing)).astype(int)
+    along = np.concatenate([np.arange(n) / n for n in steps])
+    edge = np.repeat(ends[:, 0], steps, axis=0) + along[:, None] * np.repeat(ends[:, 1] - ends[:, 0], steps, axis=0)
+    surface = np.concatenate([trimesh.sample.sample_surface(mesh, count, seed=seed)[0], edge])
+    model, data = hand.model, mujoco.MjData(hand.model)
+    geoms = np.asarray(hand.collision_geom_ids)
+    depth = np.zeros(len(np.atleast_2d(qpos)))
+    for i, q in enumerate(np.atleast_2d(qpos)):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        geoms_of_extra = geometry.geom_ids[extra_geom]
+        hand_points = np.concatenate([
+            geometry.sample_world(data),
+            data.geom_xpos[geoms_of_extra] + np.einsum("sij,sj->si", data.geom_xmat[geoms_of_extra].reshape(-1, 3, 3),
+                                                       extra_local)])
+        lo, hi = hand_points.min(axis=0) - 0.01, hand_points.max(axis=0) + 0.01
+        near = surface[np.all((surface >= lo) & (surface <= hi), axis=1)]
+        object_side = -nearest_part(model, data, geoms, near)[0].min(initial=0.0) if len(near) else 0.0
+        hand_side = -float(obj.sdf.signed_distance(hand_points).min())
+        depth[i] = max(0.0, hand_side, object_side)
+    return 1e3 * depth
+
+
 def grasp_qpos(hand: Any, grasps: GraspSet) -> np.ndarray:
     """(M, nq) configurations of a grasp set (joints from the set's DOFs via the couplings).
 

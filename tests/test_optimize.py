@@ -228,3 +228,45 @@ def test_recovers_a_demonstration_from_a_nearby_start(mug, hand_name, tmp_path):
         outcomes.append(run_trial(optimizer, hand, demo, start).outcome(criterion))
     assert len(demos) == 10
     assert outcomes.count("recovered") >= 8, outcomes
+
+
+def test_dense_penetration_is_mujocos_contact_depth_on_a_convex_object(tmp_path):
+    """On a box (its convex pieces are the box itself) the dense surface measure equals the
+    depth MuJoCo's collision finds between the hand's geoms and the object, to 0.2 mm, over
+    poses from clear of the box to a few millimetres into it (the depths a grasp has; deeper,
+    MuJoCo's depth is the distance that separates the two, no longer a point's). The
+    optimizer's own sparse measure is off by up to ~2 mm on such poses."""
+    import trimesh
+
+    from pipeline import shake
+    from pipeline.optimize import dense_penetration_mm
+    from pipeline.params import ShakeParams
+
+    mesh = tmp_path / "box.obj"
+    trimesh.creation.box((0.06, 0.04, 0.12)).export(mesh)
+    prepare_object(mesh, "box", tmp_path / "prepare", PrepareParams())
+    box = PreparedObject.load(tmp_path / "prepare")
+    rng = np.random.default_rng(3)
+    for name in ("allegro", "human20"):  # open, their fingers lie along the palm
+        hand = load_hand(name)
+        qpos = []
+        for _ in range(12):
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            hit = 0.5 * direction - box.sdf.signed_distance((0.5 * direction)[None])[0] * direction
+            qpos.append(palm_pose_facing(hand, hit + rng.uniform(-0.004, 0.004) * direction, -direction,
+                                         hand.joints_from_dofs(hand.open_dofs()), roll=rng.uniform(0, 2 * np.pi)))
+        qpos = np.array(qpos)
+        dense = dense_penetration_mm(hand, box, qpos)
+        scene = shake.build_scene(hand, box, ShakeParams())
+        adr = hand.palm_qpos_adr
+        states = shake.placement_states(scene, qpos[:, adr:adr + 3], qpos[:, adr + 3:adr + 7],
+                                        qpos[:, hand.joint_qpos_adr])
+        mujoco_mm = 1e3 * shake.penetration_depth(scene, states)
+        shallow = mujoco_mm < 5.0
+        assert shallow.sum() >= 8 and (dense[shallow] > 1.0).sum() >= 3 and (dense == 0).any(), (dense, mujoco_mm)
+        gap = dense[shallow] - mujoco_mm[shallow]
+        # MuJoCo's box-box depth is the distance that separates the boxes, which can exceed
+        # every point's depth where a part overhangs the object's edge: never below it by
+        # much, and equal to 0.2 mm on at least 80 % of the poses.
+        assert np.all(gap <= 0.2) and np.mean(np.abs(gap) <= 0.2) >= 0.8, (dense, mujoco_mm)
