@@ -434,6 +434,7 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
         (M,) depths, millimetres.
     """
     import trimesh
+    from scipy.spatial import cKDTree
 
     from pipeline.sample import primitive_surface_points
 
@@ -452,20 +453,24 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
     along = np.concatenate([np.arange(n) / n for n in steps])
     edge = np.repeat(ends[:, 0], steps, axis=0) + along[:, None] * np.repeat(ends[:, 1] - ends[:, 0], steps, axis=0)
     surface = np.concatenate([trimesh.sample.sample_surface(mesh, count, seed=seed)[0], edge])
+    tree = cKDTree(surface)
     model, data = hand.model, mujoco.MjData(hand.model)
-    geoms = np.asarray(hand.collision_geom_ids)
+    geoms = geometry.geom_ids
     depth = np.zeros(len(np.atleast_2d(qpos)))
     for i, q in enumerate(np.atleast_2d(qpos)):
         data.qpos[:] = q
         mujoco.mj_kinematics(model, data)
-        geoms_of_extra = geometry.geom_ids[extra_geom]
+        geoms_of_extra = geoms[extra_geom]
         hand_points = np.concatenate([
             geometry.sample_world(data),
             data.geom_xpos[geoms_of_extra] + np.einsum("sij,sj->si", data.geom_xmat[geoms_of_extra].reshape(-1, 3, 3),
                                                        extra_local)])
-        lo, hi = hand_points.min(axis=0) - 0.01, hand_points.max(axis=0) + 0.01
-        near = surface[np.all((surface >= lo) & (surface <= hi), axis=1)]
-        object_side = -nearest_part(model, data, geoms, near)[0].min(initial=0.0) if len(near) else 0.0
+        object_side = 0.0
+        # A point inside a part lies within the part's bounding sphere.
+        for geom, near in zip(geoms, tree.query_ball_point(data.geom_xpos[geoms], geometry.bound_radius)):
+            if near:
+                object_side = max(object_side, -float(nearest_part(model, data, np.array([geom]),
+                                                                   surface[near])[0].min()))
         hand_side = -float(obj.sdf.signed_distance(hand_points).min())
         depth[i] = max(0.0, hand_side, object_side)
     return 1e3 * depth
