@@ -99,6 +99,8 @@ def test_writes_the_grasp_set_with_scores(optimized):
 
 
 def test_penetration_at_most_two_millimetres(optimized):
+    """The bound the optimizer enforces, on its own sparse measure (hand samples, contact-map
+    points); dense_penetration_mm finds most grasps deeper (see bench_optimize)."""
     assert optimized.result.scores["penetration_mm"].max() <= 2.0
 
 
