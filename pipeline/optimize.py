@@ -456,11 +456,12 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
     tree = cKDTree(surface)
     model, data = hand.model, mujoco.MjData(hand.model)
     geoms = geometry.geom_ids
-    depth = np.zeros(len(np.atleast_2d(qpos)))
-    for i, q in enumerate(np.atleast_2d(qpos)):
+    geoms_of_extra = geoms[extra_geom]
+    qpos = np.atleast_2d(qpos)
+    depth = np.zeros(len(qpos))
+    for i, q in enumerate(qpos):
         data.qpos[:] = q
         mujoco.mj_kinematics(model, data)
-        geoms_of_extra = geoms[extra_geom]
         hand_points = np.concatenate([
             geometry.sample_world(data),
             data.geom_xpos[geoms_of_extra] + np.einsum("sij,sj->si", data.geom_xmat[geoms_of_extra].reshape(-1, 3, 3),
