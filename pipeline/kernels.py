@@ -5,7 +5,7 @@ a few hundred object-SDF lookups and a few dozen exact point-triangle queries. I
 each of these is a chain of small array operations whose per-call overhead costs more
 than the arithmetic; here each is one loop over its points, compiled once per machine
 (``cache=True`` keeps the machine code in ``__pycache__``, so spawned workers load it in
-a fraction of a second instead of compiling again, ~10 s).
+a fraction of a second instead of compiling again, ~1 min on a 2-core machine).
 
 The kernels repeat the arithmetic of their numpy twins
 (:mod:`pipeline.geometry`'s primitive distances, ``pipeline.sdf.ObjectSDF``'s trilinear
@@ -38,11 +38,17 @@ def _compile(function):
     return njit(cache=True, nogil=True)(function) if AVAILABLE else function
 
 
+def _compile_inline(function):
+    """:func:`_compile` for a small function that other kernels call per pair: compiled
+    into each caller (numba's IR inlining) instead of called through its own entry."""
+    return njit(cache=True, nogil=True, inline="always")(function) if AVAILABLE else function
+
+
 # --------------------------------------------------------------------------------------
 # Primitive signed distances (pipeline.geometry's local SDFs)
 
 
-@_compile
+@_compile_inline
 def local_sdf(geom_type, size, x, y, z, out, row):
     """Signed distance and local outward unit gradient of point (x, y, z) in a geom's
     frame; writes out[row] = (dist, gx, gy, gz)."""
@@ -114,7 +120,7 @@ def local_sdf(geom_type, size, x, y, z, out, row):
             out[row, 1], out[row, 2], out[row, 3] = 0.0, 0.0, 1.0
 
 
-@_compile
+@_compile_inline
 def pair_world(geom_xpos, geom_xmat, geom, geom_type, size, px, py, pz, out, row):
     """out[row] = (dist, world gradient) of world point p against one geom."""
     cx, cy, cz = px - geom_xpos[geom, 0], py - geom_xpos[geom, 1], pz - geom_xpos[geom, 2]
@@ -178,10 +184,12 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
 
     The points come in clusters (``cluster_of_point`` (N,), each cluster a ball of
     ``cluster_centre`` (C, 3) and ``cluster_radius`` (C,) holding its points, whose largest
-    reach is ``cluster_reach`` (C,)). The segment distance moves by at most r within a
-    ball of radius r, so a part whose bound from the cluster's centre,
-    ``seg_c - r - radius``, exceeds ``min(min_k (seg_ck + r) + 2 margin, reach_c + margin)``
-    exceeds every member's drop threshold: it is left out of the cluster's list and its
+    reach is ``cluster_reach`` (C,)). A part's exact signed distance moves by at most r
+    within a ball of radius r, so a part whose distance from the cluster's centre minus r,
+    ``SDF_c - r``, exceeds ``min(min_k (SDF_ck + r) + 2 margin, reach_c + margin)``
+    exceeds every member's drop threshold (an ellipsoid, whose distance is an estimate,
+    is bounded by its segment instead: ``seg_c - r - radius`` and ``seg_c + r``): it is
+    left out of the cluster's list and its
     members measure only the parts on the list. That changes nothing: the kept pairs are
     those within ``min(best + 2 margin, reach + margin)`` of exact distance, whichever
     parts the bounds let through, and a point's best part is always let through where
@@ -206,19 +214,30 @@ def candidate_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, seg_axis, seg_
             centre[j, k] = geom_xpos[geom, k]
             direction[j, k] = geom_xmat[geom, 3 * k + a]  # column a of R: the segment's axis
     seg = np.empty(g)
+    centre_values = np.empty((g, 4))
+    lower = np.empty(g)
     n_clusters = len(cluster_centre)
     listed = np.empty((n_clusters, g), dtype=np.int64)  # each cluster's parts, ascending
     n_listed = np.zeros(n_clusters, dtype=np.int64)
     for c in range(n_clusters):
         r = cluster_radius[c]
+        cx, cy, cz = cluster_centre[c, 0], cluster_centre[c, 1], cluster_centre[c, 2]
         least = np.inf
         for j in range(g):
-            seg[j] = _segment_distance(cluster_centre[c, 0], cluster_centre[c, 1], cluster_centre[c, 2],
-                                       centre, direction, seg_half, j)
-            least = min(least, seg[j] + r)
+            if types[j] == _ELLIPSOID:
+                # Its distance is a first-order estimate, not 1-Lipschitz: segment bounds.
+                seg[j] = _segment_distance(cx, cy, cz, centre, direction, seg_half, j)
+                lower[j] = seg[j] - r - seg_radius[j]
+                least = min(least, seg[j] + r)
+            else:
+                # An exact signed distance is 1-Lipschitz: within the ball it stays within
+                # r of its value at the centre (much tighter than the segment bounds for a box).
+                pair_world(geom_xpos, geom_xmat, geom_ids[j], types[j], sizes[j], cx, cy, cz, centre_values, j)
+                lower[j] = centre_values[j, 0] - r
+                least = min(least, centre_values[j, 0] + r)
         limit = min(least + 2.0 * margin, cluster_reach[c] + margin)
         for j in range(g):
-            if seg[j] - r - seg_radius[j] <= limit:
+            if lower[j] <= limit:
                 listed[c, n_listed[c]] = j
                 n_listed[c] += 1
     first_values = np.empty((1, 4))

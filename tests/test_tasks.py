@@ -401,6 +401,37 @@ def test_compiled_candidate_refresh_keeps_the_numpy_pairs(hand_name, monkeypatch
     assert kept > 1000
 
 
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_candidate_refresh_keeps_the_numpy_pairs_with_ellipsoids(monkeypatch):
+    """The compiled refresh bounds exact primitives by their distance from each cluster's
+    centre and an ellipsoid (a first-order distance estimate) by its segment: with half of
+    the human hand's finger capsules made ellipsoids, the same pairs as the numpy refresh."""
+    import copy
+
+    hand = copy.deepcopy(load_hand("human20"))
+    model = hand.model
+    capsules = [g for g in hand.collision_geom_ids if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+    for geom in capsules[::2]:
+        radius, half = model.geom_size[geom, :2]
+        model.geom_type[geom] = mujoco.mjtGeom.mjGEOM_ELLIPSOID
+        model.geom_size[geom] = (radius, 1.2 * radius, half + radius)
+    params = OptimizeParams()
+    contact = ContactPoints.select(sphere_contact_map(2048, np.random.default_rng(5)), params, 0)
+    kept = 0
+    for seed, gap in enumerate((-0.004, 0.0, 0.01)):
+        _, geometry, kinematics, configuration, _, _ = setup(hand, params, gap, seed)
+        task = ContactTask(geometry, kinematics, contact, params)
+        compiled, compiled_values = task._refresh_candidates(configuration.data)
+        with monkeypatch.context() as patch:
+            patch.setattr(kernels, "AVAILABLE", False)
+            reference, reference_values = task._refresh_candidates(configuration.data)
+        np.testing.assert_array_equal(compiled.point, reference.point)
+        np.testing.assert_array_equal(compiled.column, reference.column)
+        np.testing.assert_allclose(compiled_values, reference_values, rtol=0, atol=1e-12)
+        kept += int(np.isin(geometry.geom_ids[reference.column], capsules[::2]).sum())
+    assert kept > 100
+
+
 def test_thumb_query_shared_with_the_penetration_task_gives_the_same_state(grid_sphere):
     """The thumb term rides on the penetration task's object query when they share the
     kinematics; its residual and Jacobian equal those of a thumb task on its own."""
