@@ -58,6 +58,7 @@ import mink
 import mujoco
 import numpy as np
 
+from pipeline.contact import surface_guard_points
 from pipeline.errors import InputError, StageError
 from pipeline.geometry import nearest_part
 from pipeline.grasps import GraspSet
@@ -120,7 +121,7 @@ class GraspOptimizer:
     """
 
     def __init__(self, hand: HandGeometry, contact: ContactPoints, object_sdf: Any,
-                 params: OptimizeParams):
+                 params: OptimizeParams, guard: ContactPoints | None = None):
         model = hand.model
         self.hand = hand
         self.params = params
@@ -132,10 +133,17 @@ class GraspOptimizer:
         self.penetration_task = PenetrationTask(hand, self.kinematics, object_sdf, params)
         self.self_task = SelfCollisionTask(hand, self.kinematics, params)
         self.tasks = [self.contact_task, self.thumb_task, self.penetration_task, self.self_task]
+        if guard is None:
+            guard = guard_points(object_sdf, params)
+        self.guard_task: SurfaceInsideTask | None = None
+        if guard is not None:
+            self.guard_task = SurfaceInsideTask(hand, self.kinematics, guard, params,
+                                                reach_m=params.guard_margin_m)
+            self.tasks.append(self.guard_task)
         step_limit = StepLimit(model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)
         self.limits: list[mink.Limit] = [mink.ConfigurationLimit(model), step_limit]
         if params.penetration_limit:
-            self.limits.append(PenetrationLimit(self.penetration_task, self.contact_task, params,
+            self.limits.append(PenetrationLimit(self.penetration_task, self.guard_task or self.contact_task, params,
                                                 step_bound=step_limit.bound))
         self.constraints = ([mink.EqualityConstraintTask(model, cost=params.coupling_cost)]
                             if model.neq > 0 else [])
@@ -147,9 +155,10 @@ class GraspOptimizer:
             # max_penetration_m = inf switches the no-deeper rule off, the flag the rows.
             free = dataclasses.replace(params, penetration_limit=False, max_penetration_m=np.inf,
                                        drive_out_penetrating_start=False, restarts=0)
-            self._drive_out = GraspOptimizer(hand, contact, object_sdf, free)
-            self._drive_out.tasks.append(
-                SurfaceInsideTask(hand, self._drive_out.kinematics, contact, free))
+            self._drive_out = GraspOptimizer(hand, contact, object_sdf, free, guard=guard)
+            if self._drive_out.guard_task is None:
+                self._drive_out.tasks.append(
+                    SurfaceInsideTask(hand, self._drive_out.kinematics, contact, free))
 
     def objective(self) -> float:
         """L at the configuration's current q (with the activations in force)."""
@@ -162,12 +171,16 @@ class GraspOptimizer:
     def penetration_mm(self) -> float:
         """Deepest hand-object penetration at the current q, millimetres.
 
-        The larger of: hand surface samples inside the object, and contact-map points (on
-        the object surface) inside a hand part.
+        The largest of: hand surface samples inside the object, and contact-map points and
+        guard points (on the object surface) inside a hand part.
         """
-        hand_depth = self.penetration_task.state(self.configuration)["depth"]
-        part_dist = self.contact_task.state(self.configuration)["dist"]
-        depth = max(hand_depth, -part_dist.min(initial=0.0), 0.0)
+        surface = [self.contact_task] + ([self.guard_task] if self.guard_task is not None else [])
+        return self._depth_mm(self.penetration_task.state(self.configuration),
+                              [task.state(self.configuration) for task in surface])
+
+    @staticmethod
+    def _depth_mm(hand_state: dict, surface_states: list[dict]) -> float:
+        depth = max([hand_state["depth"], 0.0] + [-state["dist"].min(initial=0.0) for state in surface_states])
         return 1e3 * depth
 
     def step(self, damping: float) -> np.ndarray | None:
@@ -221,10 +234,10 @@ class GraspOptimizer:
         states = [task.state(configuration) for task in self.tasks]
         frozen = sum(float(state["error"] @ state["error"] + state.get("constant", 0.0)) for state in states)
         true = sum(float(state.get("true_value", float(state["error"] @ state["error"]))) for state in states)
-        hand_depth = states[self.tasks.index(self.penetration_task)]["depth"]
-        part_dist = states[self.tasks.index(self.contact_task)]["dist"]
-        depth = max(hand_depth, -part_dist.min(initial=0.0), 0.0)
-        return float(frozen), float(true), 1e3 * depth
+        surface = [self.contact_task] + ([self.guard_task] if self.guard_task is not None else [])
+        depth = self._depth_mm(states[self.tasks.index(self.penetration_task)],
+                               [states[self.tasks.index(task)] for task in surface])
+        return float(frozen), float(true), depth
 
     def clip_to_limits(self, qpos: np.ndarray) -> np.ndarray:
         """A copy of qpos with hinge/slide joints inside their ranges (mink needs it)."""
@@ -390,6 +403,16 @@ class GraspOptimizer:
         return self.objective(), self.contact_task.l_grasp(self.configuration)
 
 
+def guard_points(object_sdf: Any, params: OptimizeParams) -> ContactPoints | None:
+    """The object-surface points that guard penetration (``params.guard_spacing_m``), as
+    repulsive :class:`ContactPoints`; None when the spacing is 0 or the SDF has no mesh."""
+    mesh = getattr(object_sdf, "mesh", None)
+    if mesh is None or params.guard_spacing_m <= 0.0:
+        return None
+    points, normals = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg)
+    return ContactPoints(points, normals, np.zeros(len(points), dtype=bool))
+
+
 def restart_pick(residuals: list[float], depths_mm: list[float], fits: list[tuple[int, float]], choice: str,
                  bound_mm: float) -> int:
     """Index of the result that ``choice`` (``OptimizeParams.restart_choice``) keeps among
@@ -414,14 +437,16 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
     """Deepest hand-object penetration per grasp from dense surface samples, millimetres
     (0 where they do not overlap): the larger of the hand's collision-geom surfaces inside
     the object (exact signed distance) and the object's surface inside a hand part (a
-    corner or edge of the object pressed into a flat part), both sampled
-    ``samples_per_cm2`` per cm^2 (25: about a 2 mm spacing), the object's mesh edges at that
-    spacing too (its vertices included).
+    corner or edge of the object pressed into a flat part). The hand is sampled
+    ``samples_per_cm2`` per cm^2 (25: about a 2 mm spacing) with its boxes' corners and
+    edges; the object by ``contact.surface_guard_points`` at that spacing with every mesh
+    edge (its vertices included).
 
     A check of the optimizer's own measure (``GraspResult.penetration_mm``), which looks at
-    ``OptimizeParams.hand_samples_per_cm2`` (0.5) hand samples and the contact-map points in
-    use: between them a part can sink deeper. On a convex object it matches MuJoCo's contact
-    depth against the object's pieces (tests/test_optimize.py).
+    ``OptimizeParams.hand_samples_per_cm2`` (0.5) hand samples and the guard points
+    (``guard_spacing_m``, 3 mm): between them a part can sink a little deeper. On a convex
+    object it matches MuJoCo's contact depth against the object's pieces
+    (tests/test_optimize.py).
 
     Args:
         hand: a ``pipeline.hands.Hand``.
@@ -433,7 +458,6 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
     Returns:
         (M,) depths, millimetres.
     """
-    import trimesh
     from scipy.spatial import cKDTree
 
     from pipeline.sample import primitive_surface_points
@@ -445,14 +469,9 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
                for k, g in enumerate(geometry.geom_ids) if hand.model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH]
     extra_geom = np.concatenate([np.full(len(p), k) for k, p in corners]) if corners else np.zeros(0, int)
     extra_local = np.concatenate([p for _, p in corners]) if corners else np.zeros((0, 3))
-    mesh = obj.mesh
-    count = max(1, int(np.ceil(mesh.area * 1e4 * samples_per_cm2)))
-    # The mesh's corners and edges too: where a convex object first presses into a part.
-    ends = mesh.vertices[mesh.edges_unique]
-    steps = np.maximum(1, np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / spacing)).astype(int)
-    along = np.concatenate([np.arange(n) / n for n in steps])
-    edge = np.repeat(ends[:, 0], steps, axis=0) + along[:, None] * np.repeat(ends[:, 1] - ends[:, 0], steps, axis=0)
-    surface = np.concatenate([trimesh.sample.sample_surface(mesh, count, seed=seed)[0], edge])
+    # Every mesh edge (an angle of 0), its corners included: where a convex object first
+    # presses into a part.
+    surface, _ = surface_guard_points(obj.mesh, spacing, sharp_angle_deg=0.0, seed=seed)
     tree = cKDTree(surface)
     model, data = hand.model, mujoco.MjData(hand.model)
     geoms = geometry.geom_ids

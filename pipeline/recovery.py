@@ -13,8 +13,8 @@ points deeper than the bound have no limit row and the acceptance rule refuses a
 that leaves the deepest point deeper than before, so it either refuses six steps in a row
 or takes one tiny step and stops on the relative tolerance. ``GraspOptimizer`` therefore
 drives such a start out of the object first (``OptimizeParams.drive_out_penetrating_start``:
-the penalties alone, as the paper's optimizer has them, plus ``tasks.SurfaceInsideTask`` for
-the object surface inside hand parts), then optimizes from there.
+the penalties alone, as the paper's optimizer has them, with ``tasks.SurfaceInsideTask`` on
+the guard points for the object surface inside hand parts), then optimizes from there.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ class HandGeometry:
         sample_geom, sample_local = [], []
         for column, geom in enumerate(geom_ids):
             points = sample_geom_surface(int(model.geom_type[geom]), model.geom_size[geom],
-                                         params.hand_samples_per_cm2)
+                                         params.hand_samples_per_cm2, params.hand_edge_spacing_m)
             sample_local.append(points)
             sample_geom.append(np.full(len(points), column))
         hand = cls(
@@ -228,13 +228,16 @@ def _card_section(card: Any, name: str) -> dict:
     return dict(raw.get(name, {}) or {}) if isinstance(raw, dict) else {}
 
 
-def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float) -> np.ndarray:
+def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float,
+                        edge_spacing_m: float = 0.0) -> np.ndarray:
     """Deterministic, roughly even samples on a primitive's surface, in its frame.
 
     Args:
         geom_type: a MuJoCo primitive type.
         size: the geom's size vector (MuJoCo meaning per type), metres.
         per_cm2: samples per square centimetre (at least 4 per geom).
+        edge_spacing_m: a box's 12 edges also get samples at most this far apart, metres
+            (0: only the face grids' own, at the faces' spacing).
 
     Returns:
         (S, 3) local surface points, metres.
@@ -253,6 +256,15 @@ def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float) -> np.
                 face = np.zeros((grid_u.size, 3))
                 face[:, u], face[:, v], face[:, axis] = grid_u.ravel(), grid_v.ravel(), sign * half[axis]
                 faces.append(face)
+            if edge_spacing_m > 0.0:
+                # An edge pressed into the object sinks deepest, and the object's surface
+                # beside it lies only part of that depth inside the box.
+                along = np.linspace(-half[axis], half[axis], int(np.ceil(2 * half[axis] / edge_spacing_m)) + 1)
+                for su in (-1.0, 1.0):
+                    for sv in (-1.0, 1.0):
+                        edge = np.zeros((len(along), 3))
+                        edge[:, axis], edge[:, u], edge[:, v] = along, su * half[u], sv * half[v]
+                        faces.append(edge)
         return np.unique(np.round(np.concatenate(faces), 12), axis=0)
     if geom_type == SPHERE:
         return r * _fibonacci_sphere(_count(4 * np.pi * r * r, per_cm2))
@@ -622,7 +634,7 @@ class ContactTask(_ResidualTask):
     """
 
     def __init__(self, hand: HandGeometry, kinematics: Kinematics, contact: ContactPoints,
-                 params: OptimizeParams):
+                 params: OptimizeParams, reach_m: float | None = None):
         super().__init__(kinematics)
         self.hand = hand
         self.contact = contact
@@ -634,7 +646,8 @@ class ContactTask(_ResidualTask):
         # A point matters only within its own label's activation distance: attractive
         # points pull from d_a, repulsive ones push from d_r (often much shorter), so
         # each point gets its own reach and most repulsive pairs are culled.
-        self.reach = np.where(contact.attractive, hand.attract_distance_m, params.repulse_distance_m)
+        self.reach = (np.where(contact.attractive, hand.attract_distance_m, params.repulse_distance_m)
+                      if reach_m is None else np.full(len(contact.points), float(reach_m)))
         self.margin = params.candidate_margin_m
         self._seg_axis, self._seg_half, self._seg_radius = geom_segment_bounds(hand.model, hand.geom_ids)
         self._geom_types = hand.model.geom_type[hand.geom_ids].astype(np.int64)
@@ -897,18 +910,24 @@ class ContactTask(_ResidualTask):
 
 class SurfaceInsideTask(ContactTask):
     """The object surface inside the hand: ``sqrt(lambda_i) * SDF_k(p)`` for every
-    contact-map point p (either label) inside its nearest part k (SDF_k(p) < 0).
+    surface point p (the guard points of ``contact.surface_guard_points``, or the
+    contact-map points of either label) inside its nearest part k (SDF_k(p) < 0).
 
     The counterpart of :class:`PenetrationTask` (hand samples inside the object): the
     hand's samples are about 1.4 cm apart, so a thin wall can cut through a finger or the
     palm between them with the hand samples barely inside, while the wall's surface points
-    lie up to ~15 mm deep in the part. Only the optimizer's drive-out phase uses it.
+    lie up to ~15 mm deep in the part. Its state also keeps the points within
+    ``reach_m`` of a part, which :class:`PenetrationLimit` turns into QP inequalities.
     Jacobian: ``-sqrt(lambda_i) g . J_p``, the contact term's rows (the part moves, p stays).
+
+    Args:
+        reach_m: points farther than this from every part are skipped, metres; None: the
+            contact term's reach of each point's label.
     """
 
     def __init__(self, hand: HandGeometry, kinematics: Kinematics, contact: ContactPoints,
-                 params: OptimizeParams):
-        super().__init__(hand, kinematics, contact, params)
+                 params: OptimizeParams, reach_m: float | None = None):
+        super().__init__(hand, kinematics, contact, params, reach_m=reach_m)
         self.sqrt_w_i = float(np.sqrt(params.lambda_i))
 
     def _evaluate(self, configuration):
@@ -1128,13 +1147,14 @@ class PenetrationLimit(mink.Limit):
     """Hand-object non-penetration as linearized QP inequalities.
 
     For every hand sample s within ``penetration_margin_m`` of the object:
-    ``SDF(s) + grad SDF . J_s dq >= -allowance``; for every contact-map point p (on the
-    object surface) within that margin of its nearest part k:
+    ``SDF(s) + grad SDF . J_s dq >= -allowance``; for every object-surface point p of
+    ``contact`` (the guard points' :class:`SurfaceInsideTask`, or the contact term) that
+    its state holds within that margin of its nearest part k:
     ``SDF_k(p) - g . J_p dq >= -allowance``. Together they bound the penetration of the
     linearized step in both directions (hand samples into the object, object surface into
-    the primitives' edges and corners between samples). The penalty task alone trades
-    penetration against attraction; this limit makes the bound hard, as mink's
-    CollisionAvoidanceLimit does for geom pairs.
+    the parts between samples). The penalty task alone trades penetration against
+    attraction; this limit makes the bound hard, as mink's CollisionAvoidanceLimit does for
+    geom pairs.
     """
 
     def __init__(self, penetration: PenetrationTask, contact: ContactTask, params: OptimizeParams,

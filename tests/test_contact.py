@@ -10,10 +10,11 @@ import mujoco
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from pipeline.contact import (
     ContactMap, build_contact_map, contactdb_sigmoid, read_contactdb_ply, read_spec, sample_surface,
-    spec_values)
+    spec_values, surface_guard_points)
 from pipeline.errors import ContactMapError, InputError, UnknownNameError
 from pipeline.objects import PreparedObject, bundled_mesh, bundled_objects, bundled_spec, prepare_object
 from pipeline.params import ContactParams, PrepareParams
@@ -76,6 +77,33 @@ def test_points_are_on_the_surface_with_outward_normals_and_seeded(tmp_path, box
     top_bottom = np.isclose(np.abs(points[:, 2]), BOX[2] / 2).mean()
     area = 2 * BOX[0] * BOX[1] / (2 * (BOX[0] * BOX[1] + BOX[0] * BOX[2] + BOX[1] * BOX[2]))
     assert top_bottom == pytest.approx(area, abs=0.04)
+
+
+def test_guard_points_cover_the_surface_and_its_sharp_edges(box_obj):
+    """Every surface point lies within the cell diagonal of a guard point, each of the box's
+    12 edges carries points at most the spacing apart, and the points sit on the surface
+    with outward normals, the same for the same seed."""
+    spacing = 0.004
+    points, normals = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0)
+    assert np.abs(box_obj.sdf.signed_distance(points)).max() < 1e-6
+    assert np.all(box_obj.sdf.signed_distance(points + 1e-3 * normals) > 0)
+    probe, _ = sample_surface(box_obj.mesh, 20000, seed=7)
+    gap, _ = cKDTree(points).query(probe)
+    assert gap.max() <= np.sqrt(3) * spacing
+    half = np.asarray(BOX) / 2
+    on_edge = np.sum(np.isclose(np.abs(points), half, atol=1e-9), axis=1) >= 2
+    for axis in range(3):
+        for signs in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+            others = [a for a in range(3) if a != axis]
+            edge = points[on_edge & np.all(np.isclose(points[:, others], np.multiply(signs, half[others])), axis=1)]
+            along = np.sort(np.concatenate([edge[:, axis], [-half[axis], half[axis]]]))
+            assert np.diff(along).max() <= spacing + 1e-9, (axis, signs)
+    again, _ = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0)
+    assert np.array_equal(points, again)
+    # A smooth surface (no edge above the angle) gets the thinned random sample alone.
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.03)
+    smooth, _ = surface_guard_points(sphere, spacing, sharp_angle_deg=20.0)
+    assert not np.isin(sphere.vertices, smooth).all(axis=1).any()
 
 
 def test_save_load_round_trip(tmp_path, box_obj):

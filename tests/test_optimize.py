@@ -85,7 +85,7 @@ def optimized(request, mug, tmp_path_factory):
     grasps = grasps_around(mug, hand, 20)
     out = tmp_path_factory.mktemp(f"opt_{hand.name}")
     result = optimize_grasps(mug, contact_map, grasps, hand, out, OptimizeParams(), seed=0, workers=1)
-    return SimpleNamespace(hand=hand, grasps=grasps, result=result, out=out, contact_map=contact_map)
+    return SimpleNamespace(hand=hand, grasps=grasps, result=result, out=out, contact_map=contact_map, mug=mug)
 
 
 def test_writes_the_grasp_set_with_scores(optimized):
@@ -99,9 +99,14 @@ def test_writes_the_grasp_set_with_scores(optimized):
 
 
 def test_penetration_at_most_two_millimetres(optimized):
-    """The bound the optimizer enforces, on its own sparse measure (hand samples, contact-map
-    points); dense_penetration_mm finds most grasps deeper (see bench_optimize)."""
+    """The bound holds on the optimizer's own measure (hand samples, box edges, guard points)
+    and on the dense one, which agrees with MuJoCo's contact depth (the test below): without
+    the guard points most of these grasps sank 2-6 mm into the mug between samples."""
+    from pipeline.optimize import dense_penetration_mm
+
     assert optimized.result.scores["penetration_mm"].max() <= 2.0
+    dense = dense_penetration_mm(optimized.hand, optimized.mug, grasp_qpos(optimized.hand, optimized.result))
+    assert dense.max() <= 2.0, np.sort(dense)[-5:]
 
 
 def test_joint_limits_and_couplings_hold(optimized):

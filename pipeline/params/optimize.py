@@ -58,7 +58,32 @@ class OptimizeParams:
     hand_samples_per_cm2: float = 0.5
     """Surface samples on the hand's collision geoms for the intersection terms, per cm^2
     of geom surface (at least 4 per geom). This project's choice: about one per 1.4 cm x
-    1.4 cm patch; the contact-map points inside hand parts cover what falls between them."""
+    1.4 cm patch; the guard points (``guard_spacing_m``) on the object inside hand parts
+    and the box edges' samples (``hand_edge_spacing_m``) cover what falls between them."""
+    hand_edge_spacing_m: float = 0.004
+    """The edges of the hand's box geoms also get samples at most this far apart, metres
+    (0: only the face grids' own). An edge pressed into the object sinks deepest, and the
+    object's surface beside it lies only part of that depth inside the box, so the guard
+    points below cannot see it. This project's choice, measured with the guard points in
+    benchmarks/bench_optimize.py."""
+    guard_spacing_m: float = 0.004
+    """Spacing of the object-surface points that guard hand-object penetration
+    (``contact.surface_guard_points``), metres; 0 leaves the guard to the contact-map
+    points in use. The hand samples and the contact-map points alone let parts sink up to
+    ~7 mm into the object between them (a thin wall through a finger, a rim into a palm
+    box): ``optimize.dense_penetration_mm`` found 65-75 % of the mug's Allegro grasps deeper
+    than 2 mm. Every guard point inside a part adds to the intersection term (weight
+    ``lambda_i``), gets a non-penetration row within ``guard_margin_m`` and counts in the
+    penetration depth. This project's choice, measured in benchmarks/bench_optimize.py (3 mm
+    cost ~15 % more time for no fewer deep grasps, 5 mm let 2.5 % through)."""
+    guard_margin_m: float = 0.005
+    """Guard points within this distance of a hand part get a non-penetration row in the
+    QP, metres. Those farther out are not tracked until a part comes this near (a step
+    that pushes one past the depth bound is refused like any other): at 15 mm, the hand
+    samples' margin, the guard took ~1.45x the time for the same grasps."""
+    guard_sharp_angle_deg: float = 20.0
+    """Object edges whose faces meet at more than this angle get guard points along them
+    (every ``guard_spacing_m``), degrees: where a rim or a corner presses into a part."""
     penetration_limit: bool = True
     """Also bound hand-object penetration as hard QP inequalities (tasks.PenetrationLimit);
     the lambda_i penalty alone lets attraction pull parts a few mm into the object."""
@@ -66,8 +91,8 @@ class OptimizeParams:
     """Penetration the hard limit allows per linearized step, metres (half the 2 mm
     acceptance bound, leaving room for the linearization error)."""
     penetration_margin_m: float = 0.015
-    """Hand samples and contact points closer than this to the other surface get a
-    non-penetration row in the QP, metres."""
+    """Hand samples (and, without guard points, contact points) closer than this to the
+    other surface get a non-penetration row in the QP, metres."""
     candidate_margin_m: float = 0.01
     """Contact-point / hand-part candidate pairs are recomputed once a part has moved this
     far since the last time (an exact speed-up: see ContactTask.nearest), metres."""
