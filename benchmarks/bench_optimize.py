@@ -20,6 +20,7 @@ intents. Run as
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import multiprocessing
 import os
 import pickle
@@ -320,14 +321,20 @@ def main() -> None:
         release_workers()  # as in a process that runs the optimize stage alone (no sampling pool)
         full_start = worker_context().get_start_method()
         full_rows = []
-        for intent in FULL_SIZE_INTENTS:
+        full_rates = {}
+        # The stage's defaults, then the same D without the guard points and box-edge samples
+        # (the optimizer before they were added): what the dense 2 mm bound costs, this run.
+        unguarded = dataclasses.replace(params, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
+        for (label, variant), intent in itertools.product(
+                (("", params), (", without guard points or edge samples", unguarded)), FULL_SIZE_INTENTS):
             start, cpu = time.perf_counter(), cpu_seconds()
-            full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}", params, seed=0,
-                                   workers=2)
+            full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}{bool(label)}",
+                                   variant, seed=0, workers=2)
             seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
+            full_rates[intent, bool(label)] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             dense = dense_penetration_mm(hand, obj, grasp_qpos(hand, full))  # untimed: a check
-            full_rows.append([intent, len(full_D), seconds, len(full_D) / seconds, cpu,
+            full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
@@ -374,11 +381,14 @@ cores for Allegro.
                 full_rows)}
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
-  samples at {params.hand_samples_per_cm2:g} per cm^2 inside the object and the contact-map points in use inside a
-  part. *Dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, the
-  object's mesh edges included (`pipeline.optimize.dense_penetration_mm`, which matches
-  MuJoCo's contact depth on a convex object: tests/test_optimize.py): between the sparse
-  samples a part sinks deeper, and the bound does not hold there.
+  samples at {params.hand_samples_per_cm2:g} per cm^2 (box edges every {1e3 * params.hand_edge_spacing_m:g} mm) inside the object, and the
+  contact-map points in use and the guard points (every {1e3 * params.guard_spacing_m:g} mm on the object) inside a
+  part. *Dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, every
+  mesh edge included (`pipeline.optimize.dense_penetration_mm`, which matches MuJoCo's
+  contact depth on a convex object: tests/test_optimize.py). Without the guard points and
+  edge samples a part sinks deeper between the samples. What the guard costs, this run:
+  {", ".join(f"{intent} {full_rates[intent, True] / full_rates[intent, False]:.2f}x the time" for intent in FULL_SIZE_INTENTS)}
+  of the optimizer without it.
 
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).
