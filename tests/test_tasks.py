@@ -376,6 +376,19 @@ def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
             np.testing.assert_array_equal(a, b)
 
 
+def refresh_against_numpy(task, configuration, monkeypatch):
+    """The compiled candidate refresh at this configuration, checked against the numpy one
+    (same pairs in the same order, values to rounding); returns the numpy candidates."""
+    compiled, compiled_values = task._refresh_candidates(configuration.data)
+    with monkeypatch.context() as patch:
+        patch.setattr(kernels, "AVAILABLE", False)
+        reference, reference_values = task._refresh_candidates(configuration.data)
+    np.testing.assert_array_equal(compiled.point, reference.point)
+    np.testing.assert_array_equal(compiled.column, reference.column)
+    np.testing.assert_allclose(compiled_values, reference_values, rtol=0, atol=1e-12)
+    return reference
+
+
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("hand_name", HANDS)
 def test_compiled_candidate_refresh_keeps_the_numpy_pairs(hand_name, monkeypatch):
@@ -389,14 +402,8 @@ def test_compiled_candidate_refresh_keeps_the_numpy_pairs(hand_name, monkeypatch
     kept = 0
     for seed, gap in enumerate((-0.004, 0.0, 0.004, 0.012, 0.03)):
         _, geometry, kinematics, configuration, _, _ = setup(hand, params, gap, seed)
-        task = ContactTask(geometry, kinematics, contact, params)
-        compiled, compiled_values = task._refresh_candidates(configuration.data)
-        with monkeypatch.context() as patch:
-            patch.setattr(kernels, "AVAILABLE", False)
-            reference, reference_values = task._refresh_candidates(configuration.data)
-        np.testing.assert_array_equal(compiled.point, reference.point)
-        np.testing.assert_array_equal(compiled.column, reference.column)
-        np.testing.assert_allclose(compiled_values, reference_values, rtol=0, atol=1e-12)
+        reference = refresh_against_numpy(ContactTask(geometry, kinematics, contact, params), configuration,
+                                          monkeypatch)
         kept += len(reference.point)
     assert kept > 1000
 
@@ -420,14 +427,8 @@ def test_compiled_candidate_refresh_keeps_the_numpy_pairs_with_ellipsoids(monkey
     kept = 0
     for seed, gap in enumerate((-0.004, 0.0, 0.01)):
         _, geometry, kinematics, configuration, _, _ = setup(hand, params, gap, seed)
-        task = ContactTask(geometry, kinematics, contact, params)
-        compiled, compiled_values = task._refresh_candidates(configuration.data)
-        with monkeypatch.context() as patch:
-            patch.setattr(kernels, "AVAILABLE", False)
-            reference, reference_values = task._refresh_candidates(configuration.data)
-        np.testing.assert_array_equal(compiled.point, reference.point)
-        np.testing.assert_array_equal(compiled.column, reference.column)
-        np.testing.assert_allclose(compiled_values, reference_values, rtol=0, atol=1e-12)
+        reference = refresh_against_numpy(ContactTask(geometry, kinematics, contact, params), configuration,
+                                          monkeypatch)
         kept += int(np.isin(geometry.geom_ids[reference.column], capsules[::2]).sum())
     assert kept > 100
 
