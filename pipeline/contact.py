@@ -148,8 +148,7 @@ def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_de
     cell_of = cell_of.reshape(-1)
     held = np.zeros(len(first), dtype=bool)
     held[cell_of[:len(edge_points)]] = True
-    keep = first[~held]
-    keep = np.sort(keep)
+    keep = np.sort(first[~held])
     random_index = keep - len(edge_points)
     return (np.concatenate([edge_points, surface[random_index]]),
             np.concatenate([edge_normals, surface_normals[random_index]]))

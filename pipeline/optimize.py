@@ -140,6 +140,8 @@ class GraspOptimizer:
             self.guard_task = SurfaceInsideTask(hand, self.kinematics, guard, params,
                                                 reach_m=params.guard_margin_m)
             self.tasks.append(self.guard_task)
+        # The tasks whose object-surface points count in the penetration depth.
+        self.surface_tasks = [self.contact_task] + ([self.guard_task] if self.guard_task is not None else [])
         step_limit = StepLimit(model, params.step_translation_m, params.step_rotation_rad, params.step_joint_rad)
         self.limits: list[mink.Limit] = [mink.ConfigurationLimit(model), step_limit]
         if params.penetration_limit:
@@ -174,9 +176,8 @@ class GraspOptimizer:
         The largest of: hand surface samples inside the object, and contact-map points and
         guard points (on the object surface) inside a hand part.
         """
-        surface = [self.contact_task] + ([self.guard_task] if self.guard_task is not None else [])
         return self._depth_mm(self.penetration_task.state(self.configuration),
-                              [task.state(self.configuration) for task in surface])
+                              [task.state(self.configuration) for task in self.surface_tasks])
 
     @staticmethod
     def _depth_mm(hand_state: dict, surface_states: list[dict]) -> float:
@@ -234,9 +235,8 @@ class GraspOptimizer:
         states = [task.state(configuration) for task in self.tasks]
         frozen = sum(float(state["error"] @ state["error"] + state.get("constant", 0.0)) for state in states)
         true = sum(float(state.get("true_value", float(state["error"] @ state["error"]))) for state in states)
-        surface = [self.contact_task] + ([self.guard_task] if self.guard_task is not None else [])
         depth = self._depth_mm(states[self.tasks.index(self.penetration_task)],
-                               [states[self.tasks.index(task)] for task in surface])
+                               [states[self.tasks.index(task)] for task in self.surface_tasks])
         return float(frozen), float(true), depth
 
     def clip_to_limits(self, qpos: np.ndarray) -> np.ndarray:
