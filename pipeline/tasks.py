@@ -779,10 +779,14 @@ class ContactTask(_ResidualTask):
         once per configuration; the LM loop evaluates every point under two sets of gates
         (those of the previous point, then its own after refreezing)."""
         key = configuration.data.qpos.tobytes()
-        if self._nearest_key == key:
-            return self._nearest_value
+        if self._nearest_key != key:
+            self._nearest_value = self._terms(*self.nearest(configuration.data))
+            self._nearest_key = key
+        return self._nearest_value
+
+    def _terms(self, index, dist, column, grad) -> dict[str, Any]:
+        """The geometry dict of :meth:`_geometry` from the nearest parts (:meth:`nearest`)."""
         params = self.params
-        index, dist, column, grad = self.nearest(configuration.data)
         attractive = np.take(self.contact.attractive, index)
         d_a, d_r = self.hand.attract_distance_m, params.repulse_distance_m
         tol = params.attract_tolerance_m
@@ -793,13 +797,11 @@ class ContactTask(_ResidualTask):
                 index, dist, grad, self.contact.attractive, self.contact.normals, params.tau_n,
                 params.gate_band_cos, params.repulse_line_radius_m, d_r, d_a, tol)
             parked = self.n_attractive - reached
-            self._nearest_value = {
+            return {
                 "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": ~attractive,
                 "true_gate": true_gate, "pulling": pulling, "attract": attract,
                 "constant": float(self.sqrt_w_a**2 * parked * d_park**2),
                 "true_value": float(self.sqrt_w_a**2 * (attract_sq + parked * d_park**2) + self.sqrt_w_r**2 * push_sq)}
-            self._nearest_key = key
-            return self._nearest_value
         true_gate = self._gates(index, dist, grad, attractive)
         reached = attractive & (dist < d_a)
         # A point touched within the tolerance band [0, tol] is satisfied (no row).
@@ -815,12 +817,10 @@ class ContactTask(_ResidualTask):
         true_push = repulsive & (true_gate > 0.0)
         true_value = float(self.sqrt_w_a**2 * (np.sum(attract ** 2) + parked * d_park**2)
                            + self.sqrt_w_r**2 * np.sum((true_gate[true_push] * (d_r - dist[true_push])) ** 2))
-        self._nearest_value = {
+        return {
             "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": repulsive,
             "true_gate": true_gate, "pulling": pulling, "attract": attract,
             "constant": float(self.sqrt_w_a**2 * parked * d_park**2), "true_value": true_value}
-        self._nearest_key = key
-        return self._nearest_value
 
     def _evaluate(self, configuration):
         geometry = self._geometry(configuration)
@@ -929,6 +929,10 @@ class SurfaceInsideTask(ContactTask):
                  params: OptimizeParams, reach_m: float | None = None):
         super().__init__(hand, kinematics, contact, params, reach_m=reach_m)
         self.sqrt_w_i = float(np.sqrt(params.lambda_i))
+
+    def _terms(self, index, dist, column, grad) -> dict[str, Any]:
+        # No gates or attraction here: the nearest parts are all this term needs.
+        return {"index": index, "dist": dist, "column": column, "grad": grad}
 
     def _evaluate(self, configuration):
         geometry = self._geometry(configuration)
