@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError, StageError, name_list
-from pipeline.grasps import GraspSet, write_grasp_json
+from pipeline.export import export_grasp_json
+from pipeline.grasps import GraspSet
 from pipeline.io import write_text
 from pipeline.params.rank import RankParams
 
@@ -103,10 +104,7 @@ def rank_grasps(optimized: GraspSet, out_dir: Path, params: RankParams,
     top_k = min(params.top_k, len(ranked))
     top_files = [f"top/grasp_{i:03d}.json" for i in range(top_k)]
     for i, name in enumerate(top_files):
-        record = ranked.record(i, hand_card)
-        record["rank"] = i + 1
-        record["grasp_id"] = int(ranked.extra["grasp_id"][i])
-        write_grasp_json(out_dir / name, record)
+        export_grasp_json(ranked, i, out_dir / name, rank=i + 1, hand_card=hand_card)
     ranked.save(out_dir / "grasps.npz")
     write_text(out_dir / "ranked.csv", ranked_csv(ranked, top_files))
     log.info("ranked %d grasps of %s / %s / %s; best residual %.4g", len(ranked), ranked.object,
