@@ -28,6 +28,7 @@ from pipeline.io import atomic_path
 from pipeline.params import Params
 from pipeline.stages import RunContext
 from pipeline.threads import use_one_blas_thread
+from pipeline.workers import start_worker
 
 log = logging.getLogger("contactgrasp.batch")
 
@@ -190,7 +191,7 @@ class LocalExecutor:
     def __init__(self, jobs: int):
         self.pool = ProcessPoolExecutor(max_workers=max(1, jobs),
                                         mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=use_one_blas_thread)
+                                        initializer=start_worker)
 
     def map(self, fn: Callable[..., TaskResult], tasks: list[Task], *args: Any) -> Iterable[TaskResult]:
         futures = [self.pool.submit(fn, t, *args) for t in tasks]

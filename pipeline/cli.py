@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import multiprocessing
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -389,6 +391,19 @@ COMMANDS = {
 }
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived: raised in the main thread so that the stages' temporary files and
+    folders are removed on the way out, as on Ctrl-C."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    del frame
+    # Workers first: a pool's shutdown on the way out would wait for their queued tasks.
+    for child in multiprocessing.active_children():
+        child.terminate()
+    raise Terminated(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `contactgrasp` console script; returns the exit code."""
     from pipeline.progress import setup_logging
@@ -399,8 +414,12 @@ def main(argv: list[str] | None = None) -> int:
     command = tyro.extras.subcommand_cli_from_dict(
         COMMANDS, prog="contactgrasp", args=argv,
         description="ContactGrasp on MuJoCo: functional grasps from contact maps, proven in physics.")
+    previous_handler = signal.signal(signal.SIGTERM, _terminate)
     try:
         command()
+    except Terminated:
+        print("contactgrasp: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except ContactGraspError as error:
         if verbose:
             log.exception("failed")
@@ -420,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"contactgrasp: internal error: {type(error).__name__}: {error} "
               f"(rerun with -v for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     return 0
 
 

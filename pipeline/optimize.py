@@ -78,8 +78,8 @@ from pipeline.tasks import (
     SurfaceInsideTask,
     ThumbContactTask,
 )
-from pipeline.threads import one_blas_thread, use_one_blas_thread
-from pipeline.workers import load_payload, payload_file, worker_context
+from pipeline.threads import one_blas_thread
+from pipeline.workers import load_payload, payload_file, start_worker, worker_context
 
 log = logging.getLogger("contactgrasp.optimize")
 
@@ -612,7 +612,7 @@ _WORKER: GraspOptimizer | None = None
 
 def _init_worker(payload_path: str) -> None:
     global _WORKER
-    use_one_blas_thread()
+    start_worker()
     hand_geometry, contact, object_sdf, params = load_payload(payload_path)
     _WORKER = GraspOptimizer(hand_geometry, contact, object_sdf, params)
 

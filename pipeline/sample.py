@@ -55,8 +55,8 @@ from pipeline.io import write_json
 from pipeline.params.sample import SampleParams
 from pipeline.progress import track
 from pipeline.sdf import portable_sdf
-from pipeline.threads import one_blas_thread, use_one_blas_thread
-from pipeline.workers import load_payload, payload_file, worker_context
+from pipeline.threads import one_blas_thread
+from pipeline.workers import load_payload, payload_file, start_worker, worker_context
 
 log = logging.getLogger("contactgrasp.sample")
 
@@ -1968,7 +1968,7 @@ _WORKER_CPU_REPORTED = 0.0  # this worker's CPU seconds reported with its earlie
 def _init_worker(shared: Any) -> None:
     """A sampling worker's start-up: its imports (the modules of this function), one BLAS thread."""
     global _WORKER_SHARED, _WORKER_READY_AT
-    use_one_blas_thread()
+    start_worker()
     _WORKER_SHARED = shared
     _WORKER_READY_AT = time.time()
 

@@ -15,15 +15,21 @@ import side by side while the parent works.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
 import os
 import pickle
+import signal
 import sys
 import tempfile
 import threading
 from collections.abc import Iterator
 from multiprocessing.context import BaseContext
 from typing import Any
+
+from pipeline.threads import use_one_blas_thread
+
+_PR_SET_PDEATHSIG = 1  # prctl option: the signal a process gets when its parent ends (Linux)
 
 
 def worker_context() -> BaseContext:
@@ -68,3 +74,37 @@ def load_payload(path: str) -> Any:
     """The value that :func:`payload_file` wrote to ``path`` (in the worker's initializer)."""
     with open(path, "rb") as stream:
         return pickle.load(stream)
+
+
+def start_worker() -> None:
+    """What every worker process of the pipeline runs first (its pool's initializer, or the
+    first call of one): SIGTERM's default action, one BLAS thread
+    (:func:`pipeline.threads.use_one_blas_thread`), and an end together with its parent
+    (:func:`end_with_parent`)."""
+    # A forked worker inherits the CLI's SIGTERM handler (pipeline.cli), which would turn
+    # the signal into an exception in whatever task the worker runs, and the pool would
+    # carry on: a worker ends on SIGTERM.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    end_with_parent()
+    use_one_blas_thread()
+
+
+def end_with_parent() -> None:
+    """Has the kernel send this process SIGTERM when its parent process ends (Linux).
+
+    A pool's workers otherwise outlive a parent that is killed (SIGTERM from ``kill`` or a
+    scheduler, SIGKILL from the OOM killer): they are adopted by init and run their queued
+    tasks to the end, a batch's workers writing whole stages into the run directory after
+    the batch was stopped. A worker's own workers (a batch task's optimize pool) do the
+    same, so the whole tree ends. The request holds for the thread that started this
+    process, the main thread of every pool here. A no-op in the main process and on other
+    systems.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return  # not granted (e.g. a seccomp sandbox): the worker behaves as before
+    if os.getppid() != parent.pid:
+        os._exit(1)  # the parent ended before the request: no signal will come

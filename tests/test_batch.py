@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -121,3 +127,60 @@ def test_a_report_shows_the_items_that_ran_when_another_failed(tmp_path: Path, c
     page = (reports / "kettle" / "index.html").read_text()
     assert 'id="barrett-use"' in page and "use_rank01" in page
     assert 'id="barrett-handoff"' in page and "not run" in page.split('id="barrett-handoff"')[1][:200]
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # ended while listed
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"  # a zombie has ended; only its parent's wait is missing
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the workers' end is Linux's")
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_a_stopped_batch_leaves_no_worker_running(tmp_path: Path, stop: signal.Signals) -> None:
+    runs = tmp_path / "runs"
+    batch = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "batch", "knife", "mug", "--hands", "barrett", "--intents", "use",
+         "--jobs", "2", "--no-report", "--runs-dir", str(runs), "--params", str(SMALL)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    workers: list[int] = []
+    try:
+        # A stage's temporary folder, named by its process, shows that a worker has started
+        # and runs a task.
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and not any(runs.glob("*/.*.tmp-*")):
+            assert batch.poll() is None, batch.stderr.read().decode()
+            time.sleep(0.05)
+        workers = _children(batch.pid)
+        assert any(p.name.rsplit("-", 1)[1] in map(str, workers) for p in runs.glob("*/.*.tmp-*"))
+        batch.send_signal(stop)
+        batch.wait(timeout=60)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and any(map(_running, workers)):
+            time.sleep(0.1)
+        assert not [pid for pid in workers if _running(pid)], "workers outlived the stopped batch"
+        if stop == signal.SIGTERM:
+            assert batch.returncode == 128 + signal.SIGTERM
+            assert "terminated" in batch.stderr.read().decode()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(batch.pid, signal.SIGKILL)  # the session: whatever survived a failure
+        for pid in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        batch.wait()
