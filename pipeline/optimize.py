@@ -16,8 +16,9 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   QP's model and the acceptance test see the same smooth function; they are re-evaluated
   at every accepted point. Since activations change along the path, the grasp returned is
   the iterate of least true L (never worse than the input).
-- A grasp stops when an accepted step lowers L by less than ``relative_tolerance`` of L
-  or below ``absolute_tolerance``,
+- A grasp stops when an accepted step lowers L by less than ``relative_tolerance`` of the
+  part of L a step can lower (:meth:`GraspOptimizer.reducible_objective`: L less the
+  constant of the attractive points parked beyond reach) or below ``absolute_tolerance``,
   after ``max_rejections`` refused steps in a row, or after ``max_iterations`` QP solves.
 - A start deeper than ``max_penetration_m`` (``drive_out_penetrating_start``) first runs a
   drive-out phase: the same loop on L plus the object surface inside hand parts, without
@@ -165,6 +166,20 @@ class GraspOptimizer:
     def objective(self) -> float:
         """L at the configuration's current q (with the activations in force)."""
         return float(sum(task.value(self.configuration) for task in self.tasks))
+
+    def reducible_objective(self) -> float:
+        """:meth:`objective` less the contact term's parked constant at the current q.
+
+        An attractive point beyond the attraction distance costs the constant
+        ``w_a (d_a - tol)^2`` whatever the step (a point that comes within reach starts
+        pulling from that value). Where most points are parked (a start far from the
+        map's attractive region, common with the paper's 2 cm reach) the constant is most
+        of L: measured against all of L, the relative-decrease test ended such descents
+        after a few steps (tests/test_optimize.py's starts: Barrett and human20 a mean
+        4.5 and 7.2 QP solves, median L_grasp 0.86 and 0.92 of the start's; against this
+        part 19 and 22 solves, 0.53 and 0.40).
+        """
+        return self.objective() - float(self.contact_task.state(self.configuration)["constant"])
 
     def true_objective(self) -> float:
         """L at the current q with activations evaluated there (the reported residual)."""
@@ -339,7 +354,7 @@ class GraspOptimizer:
         self._unfreeze()
         l_grasp_initial = self.contact_task.l_grasp(configuration)
         self._freeze()
-        value = self.objective()
+        value, reducible = self.objective(), self.reducible_objective()
         best = (self.true_objective(), configuration.q.copy())
         damping = params.lm_damping
         # The grid SDF errs by up to ~0.5 mm near the surface: keep that much in reserve so
@@ -348,7 +363,7 @@ class GraspOptimizer:
             params.grid_penetration_margin_m if params.grid_sdf_in_iterations else 0.0))
         iterations = rejections = 0
         depth_now = self.penetration_mm()
-        converged = value < params.absolute_tolerance
+        converged = value < params.absolute_tolerance or reducible <= 0.0
         while not converged and iterations < params.max_iterations:
             iterations += 1
             q_now = configuration.q.copy()
@@ -360,15 +375,15 @@ class GraspOptimizer:
                 if depth > max(depth_bound_mm, depth_now):
                     trial = np.inf
             if velocity is not None and trial < value:
-                decrease = (value - trial) / value
                 depth_now = depth
                 if true_trial < best[0]:
                     best = (true_trial, configuration.q.copy())
                 damping = max(damping / params.lm_decrease, params.lm_min_damping)
                 rejections = 0
-                converged = decrease < params.relative_tolerance or trial < params.absolute_tolerance
+                converged = (value - trial < params.relative_tolerance * reducible
+                             or trial < params.absolute_tolerance)
                 self._freeze()  # activations of the accepted point
-                value = self.objective()
+                value, reducible = self.objective(), self.reducible_objective()
             else:
                 configuration.update(q_now)
                 damping *= params.lm_increase

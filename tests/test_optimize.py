@@ -132,6 +132,11 @@ def test_l_grasp_decreases_and_matches_the_reusable_function(optimized):
     decreased = result.scores["l_grasp"] < result.scores["l_grasp_initial"]
     assert engaged.sum() >= 10
     assert decreased[engaged].mean() >= 0.9
+    # Not by a hair: a descent runs until its steps stop lowering the part of L they can
+    # change. Measured against all of L, parked constant included, Barrett and human20
+    # stopped after a few steps at a median 0.86 and 0.92 of their start's L_grasp.
+    ratio = result.scores["l_grasp"][engaged] / result.scores["l_grasp_initial"][engaged]
+    assert np.median(ratio) <= 0.7, np.median(ratio)
     recomputed = l_grasp(optimized.hand, optimized.contact_map, result, OptimizeParams(), seed=0)
     assert np.allclose(recomputed, result.scores["l_grasp"], rtol=1e-9, atol=1e-12)
     before = l_grasp(optimized.hand, optimized.contact_map, optimized.grasps, OptimizeParams(), seed=0)
