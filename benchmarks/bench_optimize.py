@@ -13,7 +13,7 @@ of one warm optimizer (no process start-up) and the start-up cost of two workers
 as the stage starts them here, and spawned, as on macOS or from a threaded process), from
 which the time of a 2048-grasp D on 2 cores is estimated; then that time measured: a
 full-size D of the same object and hand optimized on 2 workers for each of the object's
-intents. Run as
+intents, and the L_grasp goal checked on Barrett's and human20's full-size D too. Run as
 ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
@@ -43,6 +43,9 @@ APPROACH_POINTS = 6
 FULL_SIZE_INTENTS = ("use", "handoff")
 """Intents whose maps optimize a full-size D (the stage's default sampler size, >= 2048
 grasps) on 2 workers: the goal measured directly, not estimated."""
+OTHER_HANDS = ("barrett", "human20")
+"""Hands whose full-size D is also optimized for each intent: the L_grasp goal holds for
+every hand, and these two keep the paper's 2 cm attraction reach (Allegro's card: 5 cm)."""
 DAMPING_SWEEP = (25.0, 3.0, 1.0, 0.3)
 """Initial LM damping values compared on the same D (25: the authors', the default)."""
 BASELINE_GRASPS = 6
@@ -134,6 +137,16 @@ def process_start(payload: Path, numba_cache: Path | None) -> list[float]:
     out = subprocess.run([sys.executable, "-c", COLD_START, str(payload)], cwd=ROOT, env=env,
                          capture_output=True, text=True, check=True).stdout
     return [float(x) for x in out.split()[-3:]]
+
+
+def hand_quality_row(label: str, result, seconds: float, dense_mm: np.ndarray) -> list:
+    """A row of the per-hand table: L_grasp against the start's, L, iterations, rate, depth."""
+    scores = result.scores
+    decreased = scores["l_grasp"] < scores["l_grasp_initial"]
+    ratio = scores["l_grasp"] / np.maximum(scores["l_grasp_initial"], 1e-12)
+    return [label, len(decreased), f"{100 * decreased.mean():.1f} %", float(np.median(ratio)),
+            float(np.median(scores["residual"])), float(np.mean(scores["iterations"])), len(decreased) / seconds,
+            f"{100 * np.mean(dense_mm > 2.0):.1f} %", float(dense_mm.max())]
 
 
 def cpu_seconds() -> float:
@@ -322,6 +335,7 @@ def main() -> None:
         full_start = worker_context().get_start_method()
         full_rows = []
         full_rates = {}
+        hand_rows = []  # the L_grasp goal per hand: Allegro's from this loop, the others' below
         # The stage's defaults, then the same D without the guard points and box-edge samples
         # (the optimizer before they were added): what the dense 2 mm bound costs, this run.
         unguarded = dataclasses.replace(params, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
@@ -340,6 +354,22 @@ def main() -> None:
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
                               f"{100 * np.mean(dense > 2.0):.1f} %",
                               "met" if len(full_D) / seconds >= 50 else "not met"])
+            if not label:
+                hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
+
+        # The L_grasp goal on the other hands' full-size D, the stage's defaults (untimed goal:
+        # the rates are for scale).
+        for other_name, intent in itertools.product(OTHER_HANDS, FULL_SIZE_INTENTS):
+            other = load_hand(other_name)
+            if intent == FULL_SIZE_INTENTS[0]:
+                other_D = sample_grasps(obj, other, tmp / f"sample_{other_name}", SampleParams(), seed=0, workers=2)
+                release_workers()
+            start = time.perf_counter()
+            other_result = optimize_grasps(obj, contact_maps[intent], other_D, other,
+                                           tmp / f"opt_{other_name}_{intent}", params, seed=0, workers=2)
+            seconds = time.perf_counter() - start
+            hand_rows.append(hand_quality_row(f"{other_name}, {intent}", other_result, seconds,
+                                              dense_penetration_mm(other, obj, grasp_qpos(other, other_result))))
 
     decreased = runs[2].scores["l_grasp"] < runs[2].scores["l_grasp_initial"]
     estimate = startup + 2048 / (2 * len(D) / warm_cpu)
@@ -393,6 +423,16 @@ cores for Allegro.
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).
 - L_grasp (paper: contact terms only) decreased on {100 * decreased.mean():.1f} % of D (goal >= 95 %).
+  On every hand's full-size D (the sampler's defaults; Allegro's rows are the runs above,
+  2 workers each, the stage's parameters):
+
+{markdown_table(["hand, intent", "grasps", "L_grasp decreased (goal >= 95 %)", "median L_grasp / start's",
+                 "median L", "mean iterations", "grasps/s", "dense depth > 2 mm", "dense depth max mm"],
+                hand_rows)}
+
+  Barrett and human20 keep the paper's 2 cm attraction reach, Allegro's card sets 5 cm: a
+  start with no attractive point within reach has nothing pulling it, and its L_grasp
+  moves only with the repulsive points.
 - Final residual L on the same {len(qpos)} grasps (scipy: the same objective, joint limits as
   bounds, nothing else):
 

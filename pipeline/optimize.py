@@ -459,7 +459,7 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
 
     A check of the optimizer's own measure (``GraspResult.penetration_mm``), which looks at
     ``OptimizeParams.hand_samples_per_cm2`` (0.5) hand samples and the guard points
-    (``guard_spacing_m``, 3 mm): between them a part can sink a little deeper. On a convex
+    (``guard_spacing_m``, 4 mm): between them a part can sink a little deeper. On a convex
     object it matches MuJoCo's contact depth against the object's pieces
     (tests/test_optimize.py).
 
