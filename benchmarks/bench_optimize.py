@@ -444,9 +444,9 @@ cores for Allegro.
      float(np.median(ours_penalty / np.maximum(theirs, 1e-12))), f"{np.mean(ours_penalty < theirs) * 100:.0f} %",
      float(ours_penalty_depth.max())]])}
 
-  The stage default trades L for the 2 mm penetration bound: with penalties alone the
-  attraction pulls parts several millimetres into the object, which is what scipy's
-  lower L is made of.
+  With penalties alone (scipy's problem) the attraction pulls parts up to
+  {float(ours_penalty_depth.max()):.1f} mm (mink) and {float(theirs_depth.max()):.1f} mm (scipy) into the object; the stage
+  default's hard rows hold the 2 mm bound.
 - QP solvers: only daqp is installed for qpsolvers here, so no other backend was measured.
 
 ## Initial LM damping, same D (one warm optimizer each)
