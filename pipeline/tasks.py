@@ -76,6 +76,10 @@ class HandGeometry:
         sample_local: (S, 3) samples on the geom surfaces, in geom frames, metres.
         self_pairs_excluded: (G, G) bool, geom pairs left out of the self-collision
             term because they overlap in the open hand (structural overlaps).
+        probe_geom: (Q,) index into ``geom_ids`` of every axis probe (capsules, spheres).
+        probe_local: (Q, 3) probes on the geoms' axes, in geom frames, metres.
+        probe_radius: (Q,) the geom's radius at each probe: a probe whose object SDF is d
+            has the geom's surface around it d - radius from the object, metres.
         attract_distance_m: activation distance of attractive points for this hand.
         palm_body_id: the palm body (carries the free joint).
         approach_axis: (3,) direction the palm faces, in the palm frame, or None.
@@ -93,6 +97,9 @@ class HandGeometry:
     attract_distance_m: float
     palm_body_id: int = 1
     approach_axis: np.ndarray | None = None
+    probe_geom: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    probe_local: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    probe_radius: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def build(
@@ -142,6 +149,7 @@ class HandGeometry:
                                          params.hand_samples_per_cm2, params.hand_edge_spacing_m)
             sample_local.append(points)
             sample_geom.append(np.full(len(points), column))
+        probe_geom, probe_local, probe_radius = axis_probes(model, geom_ids, params.capsule_axis_spacing_m)
         hand = cls(
             model=model, geom_ids=geom_ids, geom_body=geom_body,
             bound_radius=geom_bounding_radius(model, geom_ids),
@@ -152,6 +160,7 @@ class HandGeometry:
                                      else attract_distance_m),
             palm_body_id=int(model.body_rootid[geom_body[0]] if palm_body_id is None else palm_body_id),
             approach_axis=None if approach_axis is None else np.asarray(approach_axis, dtype=float),
+            probe_geom=probe_geom, probe_local=probe_local, probe_radius=probe_radius,
         )
         hand.self_pairs_excluded = hand._structural_overlaps(open_qpos)
         return hand
@@ -190,9 +199,11 @@ class HandGeometry:
     def sample_world(self, data: mujoco.MjData, index: np.ndarray | None = None) -> np.ndarray:
         """(S, 3) world positions of the surface samples (or of those at ``index``)."""
         index = slice(None) if index is None else np.asarray(index, dtype=int)
-        geoms = self.geom_ids[self.sample_geom[index]]
-        rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
-        return data.geom_xpos[geoms] + np.einsum("sij,sj->si", rot, self.sample_local[index])
+        return _geom_points_world(data, self.geom_ids[self.sample_geom[index]], self.sample_local[index])
+
+    def probe_world(self, data: mujoco.MjData) -> np.ndarray:
+        """(Q, 3) world positions of the axis probes."""
+        return _geom_points_world(data, self.geom_ids[self.probe_geom], self.probe_local)
 
     def _structural_overlaps(self, open_qpos: np.ndarray | None) -> np.ndarray:
         """Geom pairs of different fingers that overlap in the open hand (never separable)."""
@@ -214,6 +225,41 @@ class HandGeometry:
             a, b = self.sample_geom[sample[hit]], column[hit]
             excluded[a, b] = excluded[b, a] = True
         return excluded
+
+
+def _geom_points_world(data: mujoco.MjData, geoms: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """(N, 3) world positions of points fixed in the frames of ``geoms`` (N,) at ``local`` (N, 3)."""
+    rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    return data.geom_xpos[geoms] + np.einsum("sij,sj->si", rot, local)
+
+
+def axis_probes(model: mujoco.MjModel, geom_ids: np.ndarray, spacing_m: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the axes of the capsules and at the centres of the spheres among
+    ``geom_ids`` (G,), at most ``spacing_m`` apart along an axis, its ends included.
+
+    Returns:
+        geom (Q,) index into ``geom_ids``, local (Q, 3) points in the geom frames (a
+        capsule's axis is its z), radius (Q,) the geom's radius, metres; empty with a
+        spacing of 0 or no such geom.
+    """
+    geom, local, radius = [], [], []
+    if spacing_m > 0.0:
+        for column, g in enumerate(geom_ids):
+            kind, size = int(model.geom_type[g]), model.geom_size[g]
+            if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                count = int(np.ceil(2.0 * size[1] / spacing_m)) + 1
+                z = np.linspace(-size[1], size[1], count)
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                z = np.zeros(1)
+            else:
+                continue
+            local.append(np.column_stack([np.zeros_like(z), np.zeros_like(z), z]))
+            geom.append(np.full(len(z), column))
+            radius.append(np.full(len(z), float(size[0])))
+    if not geom:
+        return np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros(0)
+    return np.concatenate(geom), np.concatenate(local), np.concatenate(radius)
 
 
 def _card_section(card: Any, name: str) -> dict:
@@ -1024,10 +1070,14 @@ class ThumbContactTask(_ResidualTask):
 
 class PenetrationTask(_ResidualTask):
     """Hand-object intersection: ``sqrt(lambda_i) * SDF_object(s)`` for every hand surface
-    sample s inside the object (SDF < 0). Jacobian: ``sqrt(lambda_i) grad SDF . J_s``.
+    sample s inside the object (SDF < 0), and ``sqrt(lambda_i) * (SDF_object(a) - r)`` for
+    every axis probe a of a capsule or sphere of radius r that lies within r of the object
+    (``HandGeometry.probe_*``): the depth of the swept ball around a. Jacobian:
+    ``sqrt(lambda_i) grad SDF . J_s`` (J_a for a probe).
 
-    Its state also keeps the samples near the surface, which :class:`PenetrationLimit`
-    turns into QP inequalities.
+    Its state also keeps the samples and probes near the surface, which
+    :class:`PenetrationLimit` turns into QP inequalities. Probe indices follow the S
+    samples' (S + probe index).
     """
 
     SHARED_KEY = "penetration"
@@ -1043,7 +1093,8 @@ class PenetrationTask(_ResidualTask):
         self.exact_sdf = True
         self._queries_key: bytes | None = None
         self._queries: dict[str, Any] | None = None
-        self._sample_body: np.ndarray | None = None
+        self._point_body = np.concatenate([hand.geom_body[hand.sample_geom],
+                                           hand.geom_body[hand.probe_geom]]).astype(np.int64)
         kinematics.shared.setdefault(self.SHARED_KEY, self)
 
     def object_queries(self, configuration: mink.Configuration) -> dict[str, Any]:
@@ -1059,12 +1110,15 @@ class PenetrationTask(_ResidualTask):
         if key == self._queries_key:
             return self._queries
         data = configuration.data
+        queries = (self._compiled_queries(data) if kernels.AVAILABLE else None) or self._sample_queries(data)
+        self._queries = self._with_probes(data, queries)
+        self._queries_key = key
+        return self._queries
+
+    def _sample_queries(self, data: mujoco.MjData) -> dict[str, Any]:
+        """:meth:`object_queries` for the surface samples and the thumb, numpy code."""
         hand = self.hand
         sdf = self.object_sdf
-        self._queries = self._compiled_queries(data) if kernels.AVAILABLE else None
-        if self._queries is not None:
-            self._queries_key = key
-            return self._queries
         # A geom whose bounding sphere is clear of the object (centre SDF > radius + margin)
         # has no sample within the margin: skip its samples (the SDF is 1-Lipschitz).
         centres = data.geom_xpos[hand.geom_ids]
@@ -1082,11 +1136,35 @@ class PenetrationTask(_ResidualTask):
         points = np.concatenate([samples, thumb]) if thumb_near else samples
         dist, grad = object_query(sdf, points, self.exact_sdf, in_grid=True)
         count = len(samples)
-        self._queries = {"samples_idx": samples_idx, "samples": samples, "dist": dist[:count],
-                         "grad": grad[:count],
-                         "thumb": (dist[count:], grad[count:]) if thumb_near else None}
-        self._queries_key = key
-        return self._queries
+        return {"samples_idx": samples_idx, "samples": samples, "dist": dist[:count], "grad": grad[:count],
+                "thumb": (dist[count:], grad[count:]) if thumb_near else None}
+
+    def _with_probes(self, data: mujoco.MjData, queries: dict[str, Any]) -> dict[str, Any]:
+        """``queries`` with the axis probes within the margin appended (their distance
+        less the radius), exact where the SDF has an exact query and ``exact_sdf``: a
+        probe lies a radius off the surface, outside the grid's exact band."""
+        hand = self.hand
+        if len(hand.probe_geom) == 0:
+            return queries
+        sdf = self.object_sdf
+        reach = self.margin + 0.002
+        probes = hand.probe_world(data)
+        index = np.flatnonzero(object_near(sdf, probes))
+        dist, grad = object_query(sdf, probes[index], exact=False, in_grid=True)
+        dist = dist - hand.probe_radius[index]
+        keep = dist < reach + 0.005  # beyond that the exact distance cannot come within reach
+        index, dist, grad = index[keep], dist[keep], grad[keep]
+        exact = getattr(sdf, "exact", None) if self.exact_sdf else None
+        if exact is not None and index.size:
+            exact_dist, _, direction = exact.query(probes[index])
+            dist, grad = np.asarray(exact_dist) - hand.probe_radius[index], np.asarray(direction)
+        keep = dist < reach
+        index = index[keep]
+        return {**queries,
+                "samples_idx": np.concatenate([queries["samples_idx"], len(hand.sample_geom) + index]),
+                "samples": np.concatenate([queries["samples"], probes[index]]),
+                "dist": np.concatenate([queries["dist"], dist[keep]]),
+                "grad": np.concatenate([queries["grad"], grad[keep]])}
 
     def _compiled_queries(self, data: mujoco.MjData) -> dict[str, Any] | None:
         """:meth:`object_queries` with its grid part in one compiled pass
@@ -1116,10 +1194,8 @@ class PenetrationTask(_ResidualTask):
         samples_idx, samples = queries["samples_idx"], queries["samples"]
         dist, grad = queries["dist"], queries["grad"]
         if kernels.AVAILABLE:
-            if self._sample_body is None:
-                self._sample_body = hand.geom_body[hand.sample_geom].astype(np.int64)
             near_points, near_dist, near_grad, near_bodies, inside_of_near, depth = kernels.penetration_terms(
-                samples_idx, samples, dist, grad, self._sample_body, self.margin)
+                samples_idx, samples, dist, grad, self._point_body, self.margin)
             return {"error": self.sqrt_w * near_dist[inside_of_near], "points": near_points[inside_of_near],
                     "grad": near_grad[inside_of_near], "bodies": near_bodies[inside_of_near],
                     "near_points": near_points, "near_dist": near_dist, "near_grad": near_grad,
@@ -1127,9 +1203,9 @@ class PenetrationTask(_ResidualTask):
         near = dist < self.margin
         inside = dist < 0.0
         return {"error": self.sqrt_w * dist[inside], "points": samples[inside], "grad": grad[inside],
-                "bodies": hand.geom_body[hand.sample_geom[samples_idx[inside]]],
+                "bodies": self._point_body[samples_idx[inside]],
                 "near_points": samples[near], "near_dist": dist[near], "near_grad": grad[near],
-                "near_bodies": hand.geom_body[hand.sample_geom[samples_idx[near]]],
+                "near_bodies": self._point_body[samples_idx[near]],
                 # margin >= 0, so the samples inside are among the near ones
                 "inside_of_near": np.flatnonzero(inside[near]),
                 "depth": float(-dist.min(initial=0.0))}

@@ -3,6 +3,7 @@ differences for every bundled hand, activation rules, subsampling."""
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import mink
@@ -596,3 +597,72 @@ def test_compiled_jacobian_and_limit_rows_equal_the_numpy_ones(hand, monkeypatch
                 np.testing.assert_array_equal(h, h_ref)
                 rows += len(h_ref)
     assert rows > 0
+
+
+class PlaneSDF:
+    """Exact signed distance of the half-space below a plane (point ``origin``, unit ``normal``)."""
+
+    def __init__(self, origin: np.ndarray, normal: np.ndarray):
+        self.origin, self.normal = origin, normal
+
+    def signed_distance(self, points):
+        return (points - self.origin) @ self.normal
+
+    def gradient(self, points):
+        return np.broadcast_to(self.normal, points.shape).copy()
+
+
+def test_capsule_probes_measure_a_fingertip_pressed_into_a_flat_face():
+    """A fingertip capsule sunk 1.5 mm into a plane, along its whole length: the axis probes
+    give that depth exactly, and their rows match finite differences; the surface samples
+    alone, 1.4 cm apart, see less of it."""
+    hand = load_hand("human20")
+    tip = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_GEOM, "index_distal_collision")
+    assert hand.model.geom_type[tip] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    radius = float(hand.model.geom_size[tip, 0])
+    configuration = mink.Configuration(hand.model)
+    qpos = hand_near_sphere(hand, 0.05, np.random.default_rng(0))
+    configuration.update(qpos)
+    centre = configuration.data.geom_xpos[tip].copy()
+    axis = configuration.data.geom_xmat[tip].reshape(3, 3)[:, 2]
+    depth = 0.0015
+    params = OptimizeParams()
+
+    def measured(spacing_m: float, normal: np.ndarray) -> tuple[float, PenetrationTask]:
+        geometry = HandGeometry.build(hand.model, np.array([tip]), hand.thumb_site_id, {},
+                                      dataclasses.replace(params, capsule_axis_spacing_m=spacing_m))
+        kinematics = Kinematics(hand.model, np.concatenate(
+            [geometry.geom_body, [hand.model.site_bodyid[hand.thumb_site_id]]]))
+        plane = PlaneSDF(centre - (radius - depth) * normal, normal)
+        task = PenetrationTask(geometry, kinematics, plane, params)
+        return 1e3 * task.state(configuration)["depth"], task
+
+    # Planes along the axis, facing around it; the one the surface samples see least of.
+    side = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    normals = [np.cos(t) * side + np.sin(t) * np.cross(axis, side) for t in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
+    samples_only = [measured(0.0, n)[0] for n in normals]
+    normal = normals[int(np.argmin(samples_only))]
+    assert min(samples_only) < 1e3 * depth - 0.3
+    with_probes, task = measured(params.capsule_axis_spacing_m, normal)
+    assert abs(with_probes - 1e3 * depth) < 1e-9
+    assert task.compute_error(configuration).size > len(task.hand.probe_geom) // 2
+    numeric = finite_difference(task, configuration, qpos)
+    assert numeric is not None
+    assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
+
+
+def test_axis_probes_cover_every_capsule_axis_at_the_spacing():
+    hand = load_hand("human20")
+    geometry = HandGeometry.from_hand(hand, OptimizeParams())
+    spacing = OptimizeParams().capsule_axis_spacing_m
+    capsules = [k for k, g in enumerate(geometry.geom_ids) if hand.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+    assert capsules and set(np.unique(geometry.probe_geom)) == set(capsules)
+    for k in capsules:
+        size = hand.model.geom_size[geometry.geom_ids[k]]
+        z = np.sort(geometry.probe_local[geometry.probe_geom == k, 2])
+        assert np.allclose(geometry.probe_local[geometry.probe_geom == k, :2], 0.0)
+        assert np.isclose(z[0], -size[1]) and np.isclose(z[-1], size[1])
+        assert np.diff(z).max() <= spacing + 1e-12
+        assert np.allclose(geometry.probe_radius[geometry.probe_geom == k], size[0])
+    assert len(HandGeometry.from_hand(hand, dataclasses.replace(OptimizeParams(), capsule_axis_spacing_m=0.0)).probe_geom) == 0

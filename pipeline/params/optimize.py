@@ -60,6 +60,14 @@ class OptimizeParams:
     of geom surface (at least 4 per geom). This project's choice: about one per 1.4 cm x
     1.4 cm patch; the guard points (``guard_spacing_m``) on the object inside hand parts
     and the box edges' samples (``hand_edge_spacing_m``) cover what falls between them."""
+    capsule_axis_spacing_m: float = 0.003
+    """Points along the axis of every capsule (and the centre of every sphere) of the hand
+    at most this far apart, metres, ends included (0: none). A capsule is its axis swept by
+    a ball of radius r, so it sinks into the object by r - SDF(axis point) where that is
+    positive: exact at a point of the axis nearest to a flat patch of the object, and the
+    axis points' own Jacobian gives the rows. The surface samples, 1.4 cm apart, missed
+    fingertips sinking in between them by up to 1.6 mm (human20's distal capsules on the
+    mug: the optimizer's depth 1.3 mm, the dense measure's 2.9). This project's choice."""
     hand_edge_spacing_m: float = 0.004
     """The edges of the hand's box geoms also get samples at most this far apart, metres
     (0: only the face grids' own). An edge pressed into the object sinks deepest, and the
