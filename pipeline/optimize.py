@@ -17,7 +17,7 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   at every accepted point. Since activations change along the path, the grasp returned is
   the iterate of least true L (never worse than the input).
 - A grasp stops when an accepted step lowers L by less than ``relative_tolerance`` of the
-  part of L a step can lower (:meth:`GraspOptimizer.reducible_objective`: L less the
+  part of L a step can lower (L less :meth:`GraspOptimizer.parked_cost`, the
   constant of the attractive points parked beyond reach) or below ``absolute_tolerance``,
   after ``max_rejections`` refused steps in a row, or after ``max_iterations`` QP solves.
 - A start deeper than ``max_penetration_m`` (``drive_out_penetrating_start``) first runs a
@@ -78,6 +78,7 @@ from pipeline.tasks import (
     StepLimit,
     SurfaceInsideTask,
     ThumbContactTask,
+    geom_points_world,
 )
 from pipeline.threads import one_blas_thread
 from pipeline.workers import load_payload, payload_file, start_worker, worker_context
@@ -167,8 +168,9 @@ class GraspOptimizer:
         """L at the configuration's current q (with the activations in force)."""
         return float(sum(task.value(self.configuration) for task in self.tasks))
 
-    def reducible_objective(self) -> float:
-        """:meth:`objective` less the contact term's parked constant at the current q.
+    def parked_cost(self) -> float:
+        """The contact term's constant for the attractive points parked beyond reach at the
+        current q; L less it is the part of L a step can lower.
 
         An attractive point beyond the attraction distance costs the constant
         ``w_a (d_a - tol)^2`` whatever the step (a point that comes within reach starts
@@ -179,7 +181,7 @@ class GraspOptimizer:
         4.5 and 7.2 QP solves, median L_grasp 0.86 and 0.92 of the start's; against this
         part 19 and 22 solves, 0.53 and 0.40).
         """
-        return self.objective() - float(self.contact_task.state(self.configuration)["constant"])
+        return float(self.contact_task.state(self.configuration)["constant"])
 
     def true_objective(self) -> float:
         """L at the current q with activations evaluated there (the reported residual)."""
@@ -354,7 +356,8 @@ class GraspOptimizer:
         self._unfreeze()
         l_grasp_initial = self.contact_task.l_grasp(configuration)
         self._freeze()
-        value, reducible = self.objective(), self.reducible_objective()
+        value = self.objective()
+        reducible = value - self.parked_cost()
         best = (self.true_objective(), configuration.q.copy())
         damping = params.lm_damping
         # The grid SDF errs by up to ~0.5 mm near the surface: keep that much in reserve so
@@ -383,7 +386,8 @@ class GraspOptimizer:
                 converged = (value - trial < params.relative_tolerance * reducible
                              or trial < params.absolute_tolerance)
                 self._freeze()  # activations of the accepted point
-                value, reducible = self.objective(), self.reducible_objective()
+                value = self.objective()
+                reducible = value - self.parked_cost()
             else:
                 configuration.update(q_now)
                 damping *= params.lm_increase
@@ -498,8 +502,7 @@ def dense_penetration_mm(hand: Any, obj: Any, qpos: np.ndarray, samples_per_cm2:
         mujoco.mj_kinematics(model, data)
         hand_points = np.concatenate([
             geometry.sample_world(data),
-            data.geom_xpos[geoms_of_extra] + np.einsum("sij,sj->si", data.geom_xmat[geoms_of_extra].reshape(-1, 3, 3),
-                                                       extra_local)])
+            geom_points_world(data, geoms_of_extra, extra_local)])
         object_side = 0.0
         # A point inside a part lies within the part's bounding sphere.
         for geom, near in zip(geoms, tree.query_ball_point(data.geom_xpos[geoms], geometry.bound_radius)):

@@ -199,11 +199,11 @@ class HandGeometry:
     def sample_world(self, data: mujoco.MjData, index: np.ndarray | None = None) -> np.ndarray:
         """(S, 3) world positions of the surface samples (or of those at ``index``)."""
         index = slice(None) if index is None else np.asarray(index, dtype=int)
-        return _geom_points_world(data, self.geom_ids[self.sample_geom[index]], self.sample_local[index])
+        return geom_points_world(data, self.geom_ids[self.sample_geom[index]], self.sample_local[index])
 
     def probe_world(self, data: mujoco.MjData) -> np.ndarray:
         """(Q, 3) world positions of the axis probes."""
-        return _geom_points_world(data, self.geom_ids[self.probe_geom], self.probe_local)
+        return geom_points_world(data, self.geom_ids[self.probe_geom], self.probe_local)
 
     def _structural_overlaps(self, open_qpos: np.ndarray | None) -> np.ndarray:
         """Geom pairs of different fingers that overlap in the open hand (never separable)."""
@@ -227,7 +227,7 @@ class HandGeometry:
         return excluded
 
 
-def _geom_points_world(data: mujoco.MjData, geoms: np.ndarray, local: np.ndarray) -> np.ndarray:
+def geom_points_world(data: mujoco.MjData, geoms: np.ndarray, local: np.ndarray) -> np.ndarray:
     """(N, 3) world positions of points fixed in the frames of ``geoms`` (N,) at ``local`` (N, 3)."""
     rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
     return data.geom_xpos[geoms] + np.einsum("sij,sj->si", rot, local)

@@ -139,7 +139,7 @@ class OptimizeParams:
     relative_tolerance: float = 1e-2
     """Stop when an accepted step lowers the objective by less than this fraction of the
     part of it that a step can lower (L less the constant of the attractive points parked
-    beyond the attraction distance, ``GraspOptimizer.reducible_objective``). This
+    beyond the attraction distance, ``GraspOptimizer.parked_cost``). This
     project's choice, measured on the bench's D (benchmarks/bench_optimize.py): with the
     no-deeper penetration rows steps are rarely refused, and 1e-3 spent ~40 % more
     iterations on a creeping tail (mean L 0.018 vs 0.027 at 1e-2; before those rows,
