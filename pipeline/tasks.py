@@ -1141,8 +1141,17 @@ class PenetrationTask(_ResidualTask):
 
     def _with_probes(self, data: mujoco.MjData, queries: dict[str, Any]) -> dict[str, Any]:
         """``queries`` with the axis probes within the margin appended (their distance
-        less the radius), exact where the SDF has an exact query and ``exact_sdf``: a
-        probe lies a radius off the surface, outside the grid's exact band."""
+        less the radius).
+
+        Where the SDF has an exact query and ``exact_sdf`` is set, a probe is asked exactly
+        when its ball lies within the grid's exact band of the object (grid distance less
+        radius below ``exact_band_cells`` cells), as a surface sample is when it lies
+        within that band itself: the probe's own distance is a radius larger, outside the
+        band, where the grid alone would answer. The depth and the penalty therefore come
+        from exact distances; the rows of the balls farther out (up to the margin) keep the
+        grid's, which differ from the exact ones by 0.3 mm at the 99th percentile (1.1 mm
+        at most, human20's probes on the mug and the bottle), far less than the band.
+        """
         hand = self.hand
         if len(hand.probe_geom) == 0:
             return queries
@@ -1152,12 +1161,15 @@ class PenetrationTask(_ResidualTask):
         index = np.flatnonzero(object_near(sdf, probes))
         dist, grad = object_query(sdf, probes[index], exact=False, in_grid=True)
         dist = dist - hand.probe_radius[index]
-        keep = dist < reach + 0.005  # beyond that the exact distance cannot come within reach
+        keep = dist < reach
         index, dist, grad = index[keep], dist[keep], grad[keep]
         exact = getattr(sdf, "exact", None) if self.exact_sdf else None
-        if exact is not None and index.size:
-            exact_dist, _, direction = exact.query(probes[index])
-            dist, grad = np.asarray(exact_dist) - hand.probe_radius[index], np.asarray(direction)
+        band = getattr(sdf, "exact_band_cells", 0.0) * getattr(sdf, "spacing", 0.0)
+        ask = np.flatnonzero(dist < band) if exact is not None else np.zeros(0, dtype=int)
+        if ask.size:
+            exact_dist, _, direction = exact.query(probes[index[ask]])
+            dist[ask] = np.asarray(exact_dist) - hand.probe_radius[index[ask]]
+            grad[ask] = np.asarray(direction)
         keep = dist < reach
         index = index[keep]
         return {**queries,

@@ -652,6 +652,50 @@ def test_capsule_probes_measure_a_fingertip_pressed_into_a_flat_face():
     assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
 
 
+def test_axis_probes_near_the_object_are_exact_and_the_rest_close_to_it(grid_sphere):
+    """With a prepared object's grid SDF, the probes whose balls lie within the grid's exact
+    band (or inside the object) carry the exact mesh distance less the radius, so depth and
+    penalty are exact; those farther out, which only bound steps, keep the grid's value, within
+    1.5 mm of the exact one; and every probe whose exact ball distance is within the margin
+    is listed."""
+    hand = load_hand("human20")
+    params = OptimizeParams()
+    geometry = HandGeometry.from_hand(hand, params)
+    kinematics = Kinematics(hand.model, np.concatenate(
+        [geometry.geom_body, [hand.model.site_bodyid[hand.thumb_site_id]]]))
+    task = PenetrationTask(geometry, kinematics, grid_sphere, params)
+    band = grid_sphere.exact_band_cells * grid_sphere.spacing
+    reach = task.margin + 0.002
+    configuration = mink.Configuration(hand.model)
+    samples = len(geometry.sample_geom)
+    tip = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_GEOM, "index_distal_collision")
+    radius = float(hand.model.geom_size[tip, 0])
+    counted = {"exact": 0, "grid": 0}
+    rng = np.random.default_rng(3)
+    # The fingertip's centre put at a ball distance from the sphere (the palm shifted along
+    # the line through it): sunk in, in the band, and beyond it.
+    for ball_distance in (-0.001, 0.001, 0.0025, 0.004, 0.008, 0.012):
+        qpos = hand_near_sphere(hand, 0.03, rng)
+        configuration.update(qpos)
+        centre = configuration.data.geom_xpos[tip]
+        qpos[:3] += (RADIUS + radius + ball_distance - np.linalg.norm(centre)) * centre / np.linalg.norm(centre)
+        configuration.update(qpos)
+        queries = task.object_queries(configuration)
+        listed = queries["samples_idx"] >= samples
+        probe = queries["samples_idx"][listed] - samples
+        every = np.asarray(grid_sphere.exact.query(geometry.probe_world(configuration.data))[0]) \
+            - geometry.probe_radius
+        found = queries["dist"][listed]
+        near = found < band
+        assert np.allclose(found[near], every[probe][near], rtol=0.0, atol=1e-12)
+        assert np.all(np.abs(found[~near] - every[probe][~near]) < 0.0015)
+        assert np.all(every[probe][~near] > 0.0)
+        counted["exact"] += int(near.sum())
+        counted["grid"] += int((~near).sum())
+        assert set(np.flatnonzero(every < reach - 0.0015)) <= set(probe)
+    assert counted["exact"] > 0 and counted["grid"] > 0
+
+
 def test_axis_probes_cover_every_capsule_axis_at_the_spacing():
     hand = load_hand("human20")
     geometry = HandGeometry.from_hand(hand, OptimizeParams())
