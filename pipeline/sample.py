@@ -37,6 +37,7 @@ import functools
 import itertools
 import logging
 import math
+import multiprocessing.util
 import os
 import threading
 import time
@@ -2047,6 +2048,10 @@ def _worker_pool(processes: int) -> tuple[_WorkerPool, bool]:
     if _POOL is not None and _POOL.owner == os.getpid():
         _POOL.close(wait=False)
     _POOL = _WorkerPool(processes)
+    # A process that multiprocessing started (a batch job) joins its children before it
+    # exits and runs no atexit callback first: this pool's idle workers would keep it, and
+    # the batch waiting on it, from ever ending. Its exit runs this finalizer before the join.
+    multiprocessing.util.Finalize(None, release_workers, exitpriority=100)
     return _POOL, True
 
 

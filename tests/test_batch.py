@@ -184,3 +184,24 @@ def test_a_stopped_batch_leaves_no_worker_running(tmp_path: Path, stop: signal.S
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         batch.wait()
+
+
+def test_a_batch_whose_jobs_sample_in_worker_processes_ends(tmp_path: Path) -> None:
+    """A job samples with worker processes (``--workers 2``, D in several chunks), whose pool
+    stays for the job's later calls; the job must still end when the batch closes its pool,
+    and with it the batch. (The jobs used to wait forever on their idle sampling workers.)"""
+    runs = tmp_path / "runs"
+    args = [sys.executable, "-m", "pipeline.cli", "batch", "knife", "--hands", "barrett", "--intents", "use",
+            "--jobs", "1", "--workers", "2", "--no-report", "--runs-dir", str(runs), "--params", str(SMALL),
+            "--set", "sample.chunk_points=1"]
+    batch = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _, err = batch.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(batch.pid, signal.SIGKILL)
+        batch.wait()
+        pytest.fail("the batch did not end within 240 s")
+    assert batch.returncode == 0, err.decode()
+    sampled = GraspSet.load(runs / "knife" / "barrett" / "sample" / "grasps.npz")
+    assert len(sampled) > 0
+    assert (runs / "knife" / "barrett" / "use" / "shake" / "shake.csv").exists()
