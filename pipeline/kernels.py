@@ -778,23 +778,62 @@ def self_collision_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, bound_rad
 
 
 @_compile
+def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, shape, origin, spacing):
+    """World positions of the points fixed in the ``close`` geoms (stored geom by geom:
+    ``start[g] + range(count[g])``, at ``local``) that lie inside the grid, and their
+    indices."""
+    total = 0
+    for j in range(len(geom_ids)):
+        if close[j]:
+            total += count[j]
+    points = np.empty((total, 3))
+    index = np.empty(total, dtype=np.int64)
+    kept = 0
+    for j in range(len(geom_ids)):
+        if not close[j]:
+            continue
+        geom = geom_ids[j]
+        m = geom_xmat[geom]
+        for s in range(start[j], start[j] + count[j]):
+            lx, ly, lz = local[s, 0], local[s, 1], local[s, 2]
+            # The same products and sums, in the same order, as tasks.geom_points_world.
+            points[kept, 0] = geom_xpos[geom, 0] + (m[0] * lx + m[1] * ly + m[2] * lz)
+            points[kept, 1] = geom_xpos[geom, 1] + (m[3] * lx + m[4] * ly + m[5] * lz)
+            points[kept, 2] = geom_xpos[geom, 2] + (m[6] * lx + m[7] * ly + m[8] * lz)
+            keep = True
+            for k in range(3):
+                u = (points[kept, k] - origin[k]) / spacing
+                if not (u >= 0 and u <= shape[k] - 1):
+                    keep = False
+            if keep:
+                index[kept] = s
+                kept += 1
+    return index[:kept].copy(), points[:kept].copy()
+
+
+@_compile
 def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sample_start, sample_count,
-                        sample_local, thumb, table, shape, origin, spacing, band):
+                        sample_local, probe_start, probe_count, probe_local, probe_radius, thumb, table, shape,
+                        origin, spacing, band):
     """The grid part of ``tasks.PenetrationTask.object_queries`` in one pass.
 
     Geom centres inside the grid get the grid distance; a geom whose centre is farther
-    than its bounding radius + ``reach`` keeps no sample. The samples of the other geoms
-    (stored geom by geom: ``sample_start[g] + range(sample_count[g])``) that lie inside
-    the grid, then the thumb point if inside, are looked up with :func:`grid_query`.
+    than its bounding radius + ``reach`` keeps no sample and no axis probe. The samples of
+    the other geoms (stored geom by geom: ``sample_start[g] + range(sample_count[g])``),
+    then their axis probes (``probe_start``, ``probe_count``, ``probe_local``), that lie
+    inside the grid, then the thumb point if inside, are looked up with :func:`grid_query`.
+    A probe's answer is that of its ball: the distance less ``probe_radius``, flagged
+    IN_BAND when that is below ``band`` (inside the object included).
 
     Returns:
         exact_centres: True if a centre inside the grid lies within ``band`` of the
             surface (its distance needs the exact mesh): the caller then takes the
             general path and the other outputs are empty.
         samples_idx (S,), samples (S, 3): kept sample indices and world positions;
+        probes_idx (Q,), probes (Q, 3): kept probe indices and world positions;
         thumb_near: the thumb point is inside the grid;
-        values (S [+1], 4), flags (S [+1],): :func:`grid_query`'s answer for the samples
-            (and the thumb point last).
+        values (S + Q [+1], 4), flags (S + Q [+1],): :func:`grid_query`'s answer for the
+            samples, the probes (their balls) and the thumb point last.
     """
     g = len(geom_ids)
     centres = np.empty((g, 3))
@@ -804,49 +843,38 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     inside = in_grid(shape, origin, spacing, centres)
     centre_values = trilinear(table, shape, origin, spacing, centres)
     close = np.zeros(g, dtype=np.bool_)
-    total = 0
     for j in range(g):
         if not inside[j]:
             continue
         if abs(centre_values[j, 0]) < band:
-            return True, np.empty(0, dtype=np.int64), np.empty((0, 3)), False, np.empty((0, 4)), \
-                np.empty(0, dtype=np.uint8)
+            return True, np.empty(0, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64), \
+                np.empty((0, 3)), False, np.empty((0, 4)), np.empty(0, dtype=np.uint8)
         if centre_values[j, 0] < bound_radius[j] + reach:
             close[j] = True
-            total += sample_count[j]
-    points = np.empty((total + 1, 3))
-    index = np.empty(total, dtype=np.int64)
-    count = 0
-    for j in range(g):
-        if not close[j]:
-            continue
-        geom = geom_ids[j]
-        m = geom_xmat[geom]
-        for s in range(sample_start[j], sample_start[j] + sample_count[j]):
-            lx, ly, lz = sample_local[s, 0], sample_local[s, 1], sample_local[s, 2]
-            # The same products and sums, in the same order, as HandGeometry.sample_world.
-            points[count, 0] = geom_xpos[geom, 0] + (m[0] * lx + m[1] * ly + m[2] * lz)
-            points[count, 1] = geom_xpos[geom, 1] + (m[3] * lx + m[4] * ly + m[5] * lz)
-            points[count, 2] = geom_xpos[geom, 2] + (m[6] * lx + m[7] * ly + m[8] * lz)
-            keep = True
-            for k in range(3):
-                u = (points[count, k] - origin[k]) / spacing
-                if not (u >= 0 and u <= shape[k] - 1):
-                    keep = False
-            if keep:
-                index[count] = s
-                count += 1
+    samples_idx, samples = _hand_points(geom_xpos, geom_xmat, geom_ids, close, sample_start, sample_count,
+                                        sample_local, shape, origin, spacing)
+    probes_idx, probes = _hand_points(geom_xpos, geom_xmat, geom_ids, close, probe_start, probe_count,
+                                      probe_local, shape, origin, spacing)
     thumb_near = True
     for k in range(3):
         u = (thumb[k] - origin[k]) / spacing
         if not (u >= 0 and u <= shape[k] - 1):
             thumb_near = False
+    n_samples, n_probes = len(samples_idx), len(probes_idx)
+    points = np.empty((n_samples + n_probes + (1 if thumb_near else 0), 3))
+    points[:n_samples] = samples
+    points[n_samples:n_samples + n_probes] = probes
     if thumb_near:
-        for k in range(3):
-            points[count, k] = thumb[k]
-    used = count + 1 if thumb_near else count
-    values, flags = grid_query(table, shape, origin, spacing, points[:used], band)
-    return False, index[:count].copy(), points[:count].copy(), thumb_near, values, flags
+        points[-1] = thumb
+    values, flags = grid_query(table, shape, origin, spacing, points, band)
+    for q in range(n_probes):
+        row = n_samples + q
+        values[row, 0] -= probe_radius[probes_idx[q]]
+        flag = flags[row] & (255 - IN_BAND)
+        if band > 0.0 and values[row, 0] < band:
+            flag |= IN_BAND
+        flags[row] = flag
+    return False, samples_idx, samples, probes_idx, probes, thumb_near, values, flags
 
 
 @_compile

@@ -444,21 +444,24 @@ class ObjectSDF:
         values, flags = kernels.grid_query(table, shape, origin, spacing, points, band)
         return self.finish_grid_query(points, values, flags)
 
-    def finish_grid_query(self, points: np.ndarray, values: np.ndarray,
-                          flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def finish_grid_query(self, points: np.ndarray, values: np.ndarray, flags: np.ndarray,
+                          offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(dist (N,), grad (N, 3)) from :func:`pipeline.kernels.grid_query`'s answer
-        (values (N, 4), flags (N,)) for points (N, 3): flagged points asked exactly."""
+        (values (N, 4), flags (N,)) for points (N, 3): flagged points asked exactly, in one
+        query. ``offset`` (N,), if given, is subtracted from the exact distances, as the
+        grid's values already carry it (balls of that radius around the points)."""
         dist, grad = values[:, 0], values[:, 1:]
         if not flags.any():
             return dist, grad
         ask = (flags & (kernels.OUTSIDE | kernels.IN_BAND)) != 0
         flat = ((flags & kernels.FLAT) != 0) & ~ask  # a gradient-free node (a medial plane)
-        if flat.any():
-            grad[flat] = self.exact.query(points[flat])[2]
-        if ask.any():
-            d, _, direction = self.exact.query(points[ask])
-            dist[ask] = d
-            grad[ask] = direction
+        exact = ask | flat
+        if exact.any():
+            d, _, direction = self.exact.query(points[exact])
+            asked = ask[exact]
+            d = np.asarray(d)
+            dist[ask] = d[asked] if offset is None else d[asked] - offset[ask]
+            grad[exact] = direction
         return dist, grad
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:

@@ -178,12 +178,16 @@ class HandGeometry:
             palm_body_id=hand.palm_body_id, approach_axis=hand.approach_axis)
 
     def compiled_view(self) -> tuple:
-        """The hand's arrays as :func:`pipeline.kernels.self_collision_pairs` takes them
-        (after the model geom poses): built on first use, rebuilt if the exclusions change."""
+        """The hand's arrays as the compiled kernels take them: the first nine as
+        :func:`pipeline.kernels.self_collision_pairs` does (after the model geom poses), then
+        the axis probes' starts, counts, local points and radii per geom (for
+        :func:`pipeline.kernels.hand_object_queries`). Built on first use, rebuilt if the
+        exclusions change."""
         key = self.self_pairs_excluded.tobytes()
         cached = getattr(self, "_compiled_view", None)
         if cached is None or cached[0] != key:
             counts = np.bincount(self.sample_geom, minlength=len(self.geom_ids)).astype(np.int64)
+            probe_counts = np.bincount(self.probe_geom, minlength=len(self.geom_ids)).astype(np.int64)
             view = (np.asarray(self.geom_ids, dtype=np.int64),
                     self.model.geom_type[self.geom_ids].astype(np.int64),
                     np.ascontiguousarray(self.model.geom_size[self.geom_ids]),
@@ -191,7 +195,11 @@ class HandGeometry:
                     np.asarray(self.geom_finger, dtype=np.int64),
                     np.ascontiguousarray(self.self_pairs_excluded, dtype=np.bool_),
                     np.cumsum(counts) - counts, counts,
-                    np.ascontiguousarray(self.sample_local, dtype=float))
+                    np.ascontiguousarray(self.sample_local, dtype=float),
+                    # The axis probes, stored geom by geom as axis_probes lists them.
+                    np.cumsum(probe_counts) - probe_counts, probe_counts,
+                    np.ascontiguousarray(self.probe_local, dtype=float),
+                    np.ascontiguousarray(self.probe_radius, dtype=float))
             cached = (key, view)
             self._compiled_view = cached
         return cached[1]
@@ -1110,8 +1118,8 @@ class PenetrationTask(_ResidualTask):
         if key == self._queries_key:
             return self._queries
         data = configuration.data
-        queries = (self._compiled_queries(data) if kernels.AVAILABLE else None) or self._sample_queries(data)
-        self._queries = self._with_probes(data, queries)
+        compiled = self._compiled_queries(data) if kernels.AVAILABLE else None
+        self._queries = compiled or self._with_probes(data, self._sample_queries(data))
         self._queries_key = key
         return self._queries
 
@@ -1180,25 +1188,36 @@ class PenetrationTask(_ResidualTask):
 
     def _compiled_queries(self, data: mujoco.MjData) -> dict[str, Any] | None:
         """:meth:`object_queries` with its grid part in one compiled pass
-        (:func:`pipeline.kernels.hand_object_queries`), for an ``ObjectSDF``; None where
-        the general path must answer (another SDF, a geom centre within the exact band)."""
+        (:func:`pipeline.kernels.hand_object_queries`), the axis probes included, and its
+        exact part in one mesh query, for an ``ObjectSDF``; None where the general path
+        must answer (another SDF, a geom centre within the exact band)."""
         sdf = self.object_sdf
         grid_arrays = getattr(sdf, "grid_arrays", None)
         if grid_arrays is None:
             return None
         hand = self.hand
         table, shape, origin, spacing, band = grid_arrays(self.exact_sdf)
-        view = hand.compiled_view()  # starts, counts and local samples in geom order
-        exact_centres, samples_idx, samples, thumb_near, values, flags = kernels.hand_object_queries(
-            data.geom_xpos, data.geom_xmat, view[0], view[3], self.margin + 0.002, view[6], view[7], view[8],
-            data.site_xpos[hand.thumb_site_id], table, shape, origin, spacing, band)
+        view = hand.compiled_view()  # starts, counts and local points in geom order
+        thumb = data.site_xpos[hand.thumb_site_id]
+        reach = self.margin + 0.002
+        exact_centres, samples_idx, samples, probes_idx, probes, thumb_near, values, flags = \
+            kernels.hand_object_queries(data.geom_xpos, data.geom_xmat, view[0], view[3], reach, view[6], view[7],
+                                        view[8], view[9], view[10], view[11], view[12], thumb, table, shape, origin,
+                                        spacing, band)
         if exact_centres:
             return None
-        points = np.concatenate([samples, data.site_xpos[hand.thumb_site_id][None]]) if thumb_near else samples
-        dist, grad = sdf.finish_grid_query(points, values, flags)
-        count = len(samples)
-        return {"samples_idx": samples_idx, "samples": samples, "dist": dist[:count], "grad": grad[:count],
-                "thumb": (dist[count:], grad[count:]) if thumb_near else None}
+        count, probe_end = len(samples), len(samples) + len(probes)
+        points = np.concatenate([samples, probes, thumb[None]] if thumb_near else [samples, probes])
+        offset = np.zeros(len(points))
+        offset[count:probe_end] = hand.probe_radius[probes_idx]
+        dist, grad = sdf.finish_grid_query(points, values, flags, offset)
+        # A probe is kept while its ball lies within reach (as in _with_probes).
+        keep = np.flatnonzero(dist[count:probe_end] < reach)
+        return {"samples_idx": np.concatenate([samples_idx, len(hand.sample_geom) + probes_idx[keep]]),
+                "samples": np.concatenate([samples, probes[keep]]),
+                "dist": np.concatenate([dist[:count], dist[count + keep]]),
+                "grad": np.concatenate([grad[:count], grad[count + keep]]),
+                "thumb": (dist[probe_end:], grad[probe_end:]) if thumb_near else None}
 
     def _evaluate(self, configuration):
         hand = self.hand
@@ -1314,7 +1333,8 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
         part and the part's outward gradient there.
     """
     if kernels.AVAILABLE:
-        sample, column, values = kernels.self_collision_pairs(data.geom_xpos, data.geom_xmat, *hand.compiled_view())
+        view = hand.compiled_view()
+        sample, column, values = kernels.self_collision_pairs(data.geom_xpos, data.geom_xmat, *view[:9])
         return (sample, column, values[:, 0], values[:, 1:]) if sample.size else None
     centres = data.geom_xpos[hand.geom_ids]
     finger = hand.geom_finger

@@ -489,14 +489,15 @@ def test_compiled_self_collision_pairs_equal_the_numpy_ones(hand_name, monkeypat
 
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("gap", [-0.002, 0.004, 0.02])
-def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypatch):
-    """The penetration task's object query in one compiled pass keeps the same samples,
-    in the same order, with the numpy path's distances, gradients and thumb answer to
-    rounding, whether the hand presses into the grid sphere, touches it or hovers; so do
-    the task's near and inside samples."""
-    hand = load_hand("allegro")
+@pytest.mark.parametrize("hand_name", ["allegro", "human20"])
+def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, hand_name, monkeypatch):
+    """The penetration task's object query in one compiled pass keeps the same samples and
+    axis probes, in the same order, with the numpy path's distances, gradients and thumb
+    answer to rounding, whether the hand presses into the grid sphere, touches it or
+    hovers; so do the task's near and inside samples."""
+    hand = load_hand(hand_name)
     params = OptimizeParams()
-    found = inside = 0
+    found = inside = probes = 0
     for seed in range(4):
         _, geometry, kinematics, configuration, _, sdf = setup(hand, params, gap, 20 + seed, grid_sphere)
         answers = []
@@ -518,7 +519,9 @@ def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, monkeypa
             for a, b in zip(got["thumb"], want["thumb"]):
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
         found += len(want["samples_idx"])
+        probes += int(np.count_nonzero(want["samples_idx"] >= len(geometry.sample_geom)))
     assert found > 0
+    assert probes > 0 or hand_name != "human20"  # its finger capsules reach the sphere
     assert inside > 0 or gap > 0  # pressed in, some samples are inside
 
 
