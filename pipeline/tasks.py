@@ -27,6 +27,7 @@ any object with ``signed_distance(points (N,3)) -> (N,)`` and ``gradient(points)
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Protocol
 
 import mink
@@ -178,16 +179,12 @@ class HandGeometry:
             palm_body_id=hand.palm_body_id, approach_axis=hand.approach_axis)
 
     def compiled_view(self) -> tuple:
-        """The hand's arrays as the compiled kernels take them: the first nine as
-        :func:`pipeline.kernels.self_collision_pairs` does (after the model geom poses), then
-        the axis probes' starts, counts, local points and radii per geom (for
-        :func:`pipeline.kernels.hand_object_queries`). Built on first use, rebuilt if the
-        exclusions change."""
+        """The hand's arrays as :func:`pipeline.kernels.self_collision_pairs` takes them
+        (after the model geom poses): built on first use, rebuilt if the exclusions change."""
         key = self.self_pairs_excluded.tobytes()
         cached = getattr(self, "_compiled_view", None)
         if cached is None or cached[0] != key:
             counts = np.bincount(self.sample_geom, minlength=len(self.geom_ids)).astype(np.int64)
-            probe_counts = np.bincount(self.probe_geom, minlength=len(self.geom_ids)).astype(np.int64)
             view = (np.asarray(self.geom_ids, dtype=np.int64),
                     self.model.geom_type[self.geom_ids].astype(np.int64),
                     np.ascontiguousarray(self.model.geom_size[self.geom_ids]),
@@ -195,14 +192,19 @@ class HandGeometry:
                     np.asarray(self.geom_finger, dtype=np.int64),
                     np.ascontiguousarray(self.self_pairs_excluded, dtype=np.bool_),
                     np.cumsum(counts) - counts, counts,
-                    np.ascontiguousarray(self.sample_local, dtype=float),
-                    # The axis probes, stored geom by geom as axis_probes lists them.
-                    np.cumsum(probe_counts) - probe_counts, probe_counts,
-                    np.ascontiguousarray(self.probe_local, dtype=float),
-                    np.ascontiguousarray(self.probe_radius, dtype=float))
+                    np.ascontiguousarray(self.sample_local, dtype=float))
             cached = (key, view)
             self._compiled_view = cached
         return cached[1]
+
+    @functools.cached_property
+    def compiled_probes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The axis probes as :func:`pipeline.kernels.hand_object_queries` takes them: start
+        (G,) and count (G,) per geom (they are stored geom by geom, as :func:`axis_probes`
+        lists them), local points (Q, 3) and radii (Q,)."""
+        counts = np.bincount(self.probe_geom, minlength=len(self.geom_ids)).astype(np.int64)
+        return (np.cumsum(counts) - counts, counts, np.ascontiguousarray(self.probe_local, dtype=float),
+                np.ascontiguousarray(self.probe_radius, dtype=float))
 
     def sample_world(self, data: mujoco.MjData, index: np.ndarray | None = None) -> np.ndarray:
         """(S, 3) world positions of the surface samples (or of those at ``index``)."""
@@ -1197,13 +1199,12 @@ class PenetrationTask(_ResidualTask):
             return None
         hand = self.hand
         table, shape, origin, spacing, band = grid_arrays(self.exact_sdf)
-        view = hand.compiled_view()  # starts, counts and local points in geom order
+        view = hand.compiled_view()  # starts, counts and local samples in geom order
         thumb = data.site_xpos[hand.thumb_site_id]
         reach = self.margin + 0.002
         exact_centres, samples_idx, samples, probes_idx, probes, thumb_near, values, flags = \
             kernels.hand_object_queries(data.geom_xpos, data.geom_xmat, view[0], view[3], reach, view[6], view[7],
-                                        view[8], view[9], view[10], view[11], view[12], thumb, table, shape, origin,
-                                        spacing, band)
+                                        view[8], *hand.compiled_probes, thumb, table, shape, origin, spacing, band)
         if exact_centres:
             return None
         count, probe_end = len(samples), len(samples) + len(probes)
@@ -1333,8 +1334,7 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
         part and the part's outward gradient there.
     """
     if kernels.AVAILABLE:
-        view = hand.compiled_view()
-        sample, column, values = kernels.self_collision_pairs(data.geom_xpos, data.geom_xmat, *view[:9])
+        sample, column, values = kernels.self_collision_pairs(data.geom_xpos, data.geom_xmat, *hand.compiled_view())
         return (sample, column, values[:, 0], values[:, 1:]) if sample.size else None
     centres = data.geom_xpos[hand.geom_ids]
     finger = hand.geom_finger
