@@ -293,8 +293,13 @@ def fill_holes(mesh: trimesh.Trimesh) -> int:
 # --------------------------------------------------------------------------- CoACD
 
 
-def _coacd_child(in_path: str, out_path: str, options: dict) -> None:
-    """Runs CoACD on the mesh in ``in_path`` (npz) and saves its pieces to ``out_path``."""
+def _coacd_child(in_path: str, out_path: str, options: dict, parent_pid: int) -> None:
+    """Runs CoACD on the mesh in ``in_path`` (npz) and saves its pieces to ``out_path``,
+    ending with its parent ``parent_pid`` (a stopped batch's worker, a killed CLI) instead
+    of running on as an orphan."""
+    from pipeline.workers import end_with_parent
+
+    end_with_parent(parent_pid)
     import coacd
 
     coacd.set_log_level("error")
@@ -330,12 +335,13 @@ def convex_decomposition(mesh: trimesh.Trimesh, params: PrepareParams) -> tuple[
         # A fresh interpreter, not a fork: CoACD may abort() or hang, and a fork would copy the
         # parent's threads (BLAS, ray) half-way; this also works from any __main__.
         code = ("import json, sys; from pipeline.objects import _coacd_child; "
-                "_coacd_child(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]))")
+                "_coacd_child(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), int(sys.argv[4]))")
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [str(Path(__file__).resolve().parent.parent), os.environ.get("PYTHONPATH", "")]))
         try:
-            child = subprocess.run([sys.executable, "-c", code, in_path, out_path, json.dumps(options)],
-                                   env=env, capture_output=True, text=True, timeout=params.coacd_timeout_s)
+            command = [sys.executable, "-c", code, in_path, out_path, json.dumps(options), str(os.getpid())]
+            child = subprocess.run(command, env=env, capture_output=True, text=True,
+                                   timeout=params.coacd_timeout_s)
             exitcode, stderr = child.returncode, child.stderr.strip().splitlines()
         except subprocess.TimeoutExpired:
             exitcode, stderr = None, []

@@ -89,22 +89,31 @@ def start_worker() -> None:
     use_one_blas_thread()
 
 
-def end_with_parent() -> None:
+def end_with_parent(parent_pid: int | None = None) -> None:
     """Has the kernel send this process SIGTERM when its parent process ends (Linux).
 
     A pool's workers otherwise outlive a parent that is killed (SIGTERM from ``kill`` or a
     scheduler, SIGKILL from the OOM killer): they are adopted by init and run their queued
     tasks to the end, a batch's workers writing whole stages into the run directory after
-    the batch was stopped. A worker's own workers (a batch task's optimize pool) do the
-    same, so the whole tree ends. The request holds for the thread that started this
-    process, the main thread of every pool here. A no-op in the main process and on other
-    systems.
+    the batch was stopped. A worker's own workers (a batch task's optimize pool) and its
+    CoACD process do the same, so the whole tree ends. The request holds for the thread
+    that started this process: the main thread of every pool here, and for a
+    ``subprocess`` child the thread that waits for it. A no-op in the main process and on
+    other systems.
+
+    Args:
+        parent_pid: the process that started this one, for a child that ``subprocess``
+            started (CoACD's); None: multiprocessing's parent (none in the main process).
     """
-    parent = multiprocessing.parent_process()
-    if parent is None or not sys.platform.startswith("linux"):
+    if parent_pid is None:
+        parent = multiprocessing.parent_process()
+        if parent is None:
+            return
+        parent_pid = parent.pid
+    if not sys.platform.startswith("linux"):
         return
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
         return  # not granted (e.g. a seccomp sandbox): the worker behaves as before
-    if os.getppid() != parent.pid:
+    if os.getppid() != parent_pid:
         os._exit(1)  # the parent ended before the request: no signal will come

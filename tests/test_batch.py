@@ -142,6 +142,23 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+def _descendants(pid: int) -> list[int]:
+    """``pid``'s children, their children and so on (from /proc)."""
+    found, frontier = [], [pid]
+    while frontier:
+        children = [child for parent in frontier for child in _children(parent)]
+        found += children
+        frontier = children
+    return found
+
+
+def _runs_coacd(pid: int) -> bool:
+    try:
+        return b"_coacd_child" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+
+
 def _running(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -152,35 +169,42 @@ def _running(pid: int) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the workers' end is Linux's")
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
-def test_a_stopped_batch_leaves_no_worker_running(tmp_path: Path, stop: signal.Signals) -> None:
+def test_a_stopped_batch_leaves_no_process_running(tmp_path: Path, stop: signal.Signals) -> None:
+    """Stopped while its workers run CoACD in prepare, by SIGTERM (``kill``, a scheduler) or
+    SIGKILL (the OOM killer; the workers then get SIGTERM as their parent ends): the
+    workers end, and so do their CoACD processes, which used to run on as orphans. CoACD
+    is set to a finer decomposition here, which takes it over a minute on the mug (5.5 s
+    at the defaults), so that an orphan would still be running when the test looks (the
+    bottle's takes longer still)."""
     runs = tmp_path / "runs"
+    slow_coacd = ["prepare.coacd_threshold=0.005", "prepare.coacd_max_parts=-1", "prepare.coacd_mcts_iterations=200"]
     batch = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "batch", "knife", "mug", "--hands", "barrett", "--intents", "use",
-         "--jobs", "2", "--no-report", "--runs-dir", str(runs), "--params", str(SMALL)],
+        [sys.executable, "-m", "pipeline.cli", "batch", "bottle", "mug", "--hands", "barrett", "--intents", "use",
+         "--jobs", "2", "--no-report", "--runs-dir", str(runs), "--params", str(SMALL), "--set", *slow_coacd],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    workers: list[int] = []
+    started: list[int] = []
     try:
-        # A stage's temporary folder, named by its process, shows that a worker has started
-        # and runs a task.
         deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline and not any(runs.glob("*/.*.tmp-*")):
+        while time.monotonic() < deadline and sum(map(_runs_coacd, started)) < 2:
             assert batch.poll() is None, batch.stderr.read().decode()
-            time.sleep(0.05)
-        workers = _children(batch.pid)
-        assert any(p.name.rsplit("-", 1)[1] in map(str, workers) for p in runs.glob("*/.*.tmp-*"))
+            started = _descendants(batch.pid)
+            time.sleep(0.02)
+        assert sum(map(_runs_coacd, started)) == 2, "the two workers did not both reach CoACD within 120 s"
+        # A stage's temporary folder, named by its process, shows that the worker runs it.
+        assert any(p.name.rsplit("-", 1)[1] in map(str, started) for p in runs.glob("*/.*.tmp-*"))
         batch.send_signal(stop)
         batch.wait(timeout=60)
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and any(map(_running, workers)):
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline and any(map(_running, started)):
             time.sleep(0.1)
-        assert not [pid for pid in workers if _running(pid)], "workers outlived the stopped batch"
+        assert not [pid for pid in started if _running(pid)], "processes outlived the stopped batch"
         if stop == signal.SIGTERM:
             assert batch.returncode == 128 + signal.SIGTERM
             assert "terminated" in batch.stderr.read().decode()
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(batch.pid, signal.SIGKILL)  # the session: whatever survived a failure
-        for pid in workers:
+        for pid in started:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         batch.wait()
