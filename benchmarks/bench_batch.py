@@ -52,10 +52,30 @@ def stage_walls(runs: Path, obj: str, hand: str, intent: str) -> dict[str, float
     return walls
 
 
-def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers: int) -> tuple[str, list]:
-    """Times every item; returns the markdown table and the rows (last column: the goal)."""
+def compile_kernels(obj: str, hand: str, intent: str, workers: int) -> float:
+    """Runs one item at the small fixture's sizes, untimed by the items, so that the numba
+    kernels of the sampler and the optimizer are compiled and cached before them (once per
+    machine and source version: a fresh clone's first item would pay it, in each of its
+    optimize workers at once). Returns its wall time, s."""
+    runs = Path(tempfile.mkdtemp(prefix="bench_e2e_compile_"))
+    ctx = RunContext(runs_dir=runs, params=load_params(SMALL), seed=0, workers=workers)
+    start = time.perf_counter()
+    try:
+        results = run_waves(plan([obj], [hand], [intent], report=False), ctx, runs / "reports", False)
+    finally:
+        shutil.rmtree(runs, ignore_errors=True)
+    failed = [r for r in results if r.status == "failed"]
+    if failed:
+        raise RuntimeError(f"the kernel warm-up item failed: {failed[0].error}")
+    return time.perf_counter() - start
+
+
+def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers: int) -> tuple[str, list, float]:
+    """Times every item; returns the markdown table, the rows (last column: the goal) and
+    the wall time of :func:`compile_kernels` before them, s."""
     from pipeline.grasps import GraspSet
 
+    warm_up_s = compile_kernels(objects[0], hands[0], intents[0], workers)
     runs = Path(tempfile.mkdtemp(prefix="bench_e2e_"))
     ctx = RunContext(runs_dir=runs, params=Params(), seed=0, workers=workers)
     # CoACD cached: prepare first, outside the timed items.
@@ -83,7 +103,12 @@ def end_to_end(objects: list[str], hands: list[str], intents: list[str], workers
     shutil.rmtree(runs, ignore_errors=True)
     header = ["object", "hand", "intent", "|D|", "item wall s (CoACD cached)",
               "item alone s (with sample)", *[f"{s} s" for s in STAGES[1:]], "goal < 60 s"]
-    return markdown_table(header, rows), rows
+    return markdown_table(header, rows), rows, warm_up_s
+
+
+def warm_up_note(warm_up_s: float) -> str:
+    return (f"Before the items, one item at the sizes of tests/fixtures/small_run.toml ({warm_up_s:.0f} s, "
+            "untimed) compiled the numba kernels into their cache, as a machine's first run does once.")
 
 
 def sweep_summary(rows: list) -> str:
@@ -152,23 +177,24 @@ def main() -> None:
         objects = sorted(p.parent.name for p in (ROOT / "objects").glob("*/mesh.obj"))
         intents = sorted(p.stem for p in (ROOT / "objects" / objects[0]).glob("*.json"))
         load_before = os.getloadavg()
-        table, rows = end_to_end(objects, args.hands, intents, args.workers)
+        table, rows, warm_up_s = end_to_end(objects, args.hands, intents, args.workers)
         path = write_report("batch_sweep", "Batch: end to end, every bundled object x hand x intent", (
             "## Every item, full default sizes\n\n"
             f"optimize with {args.workers} worker processes; stage times from the manifests; CoACD "
             "cached (prepare ran first, untimed). Items run one after the other in this order; an "
             "object x hand's second intent reuses its D, so *item alone* adds the sample stage's "
             "wall to it: that is the item as a batch of its own would take, and the goal applies "
-            f"to it. Load average (1 min) before: {load_before[0]:.1f}, at the end: "
+            f"to it. {warm_up_note(warm_up_s)} Load average (1 min) before: {load_before[0]:.1f}, at the end: "
             f"{os.getloadavg()[0]:.1f} (2 cores).\n\n"
             + sweep_summary(rows) + "\n\n" + table))
         print(path.read_text())
         return
     if not args.skip_end_to_end:
+        table, _, warm_up_s = end_to_end(args.objects, args.hands, args.intents, args.workers)
         path = write_report("batch", "Batch: end to end per item", (
             "## End to end per item, full default sizes\n\n"
-            f"optimize with {args.workers} worker processes; stage times from the manifests.\n\n"
-            + end_to_end(args.objects, args.hands, args.intents, args.workers)[0]))
+            f"optimize with {args.workers} worker processes; stage times from the manifests. "
+            f"{warm_up_note(warm_up_s)}\n\n" + table))
         print(path.read_text())
     if args.skip_scaling:
         return
