@@ -98,8 +98,8 @@ def end_with_parent(parent_pid: int | None = None) -> None:
     the batch was stopped. A worker's own workers (a batch task's optimize pool) and its
     CoACD process do the same, so the whole tree ends. The request holds for the thread
     that started this process: the main thread of every pool here, and for a
-    ``subprocess`` child the thread that waits for it. A no-op in the main process and on
-    other systems.
+    ``subprocess`` child the thread that waits for it. A no-op on other systems, and in
+    the main process unless ``parent_pid`` is given.
 
     Args:
         parent_pid: the process that started this one, for a child that ``subprocess``
