@@ -62,6 +62,13 @@ class SignedDistanceField(Protocol):
 # The hand as the tasks see it
 
 
+def _geom_runs(geom_of_point: np.ndarray, n_geoms: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start (G,) and count (G,) of each geom's run in points stored geom by geom, given
+    each point's geom index (P,); int64, as the compiled kernels take them."""
+    counts = np.bincount(geom_of_point, minlength=n_geoms).astype(np.int64)
+    return np.cumsum(counts) - counts, counts
+
+
 @dataclasses.dataclass
 class HandGeometry:
     """What the tasks need of a hand: collision primitives, fingers, thumb point, samples.
@@ -184,14 +191,14 @@ class HandGeometry:
         key = self.self_pairs_excluded.tobytes()
         cached = getattr(self, "_compiled_view", None)
         if cached is None or cached[0] != key:
-            counts = np.bincount(self.sample_geom, minlength=len(self.geom_ids)).astype(np.int64)
+            starts, counts = _geom_runs(self.sample_geom, len(self.geom_ids))
             view = (np.asarray(self.geom_ids, dtype=np.int64),
                     self.model.geom_type[self.geom_ids].astype(np.int64),
                     np.ascontiguousarray(self.model.geom_size[self.geom_ids]),
                     np.ascontiguousarray(self.bound_radius, dtype=float),
                     np.asarray(self.geom_finger, dtype=np.int64),
                     np.ascontiguousarray(self.self_pairs_excluded, dtype=np.bool_),
-                    np.cumsum(counts) - counts, counts,
+                    starts, counts,
                     np.ascontiguousarray(self.sample_local, dtype=float))
             cached = (key, view)
             self._compiled_view = cached
@@ -202,8 +209,8 @@ class HandGeometry:
         """The axis probes as :func:`pipeline.kernels.hand_object_queries` takes them: start
         (G,) and count (G,) per geom (they are stored geom by geom, as :func:`axis_probes`
         lists them), local points (Q, 3) and radii (Q,)."""
-        counts = np.bincount(self.probe_geom, minlength=len(self.geom_ids)).astype(np.int64)
-        return (np.cumsum(counts) - counts, counts, np.ascontiguousarray(self.probe_local, dtype=float),
+        return (*_geom_runs(self.probe_geom, len(self.geom_ids)),
+                np.ascontiguousarray(self.probe_local, dtype=float),
                 np.ascontiguousarray(self.probe_radius, dtype=float))
 
     def sample_world(self, data: mujoco.MjData, index: np.ndarray | None = None) -> np.ndarray:
@@ -1345,8 +1352,7 @@ def self_collision_pairs(hand: HandGeometry, data: mujoco.MjData):
     own, other = np.nonzero(close)
     if own.size == 0:
         return None
-    counts = np.bincount(hand.sample_geom, minlength=len(hand.geom_ids))
-    starts = np.cumsum(counts) - counts
+    starts, counts = _geom_runs(hand.sample_geom, len(hand.geom_ids))
     # Samples are stored geom by geom, so the samples of geom g are starts[g] + range(counts[g]):
     # the concatenated ranges are a running count restarted at every pair.
     repeats = counts[own]
