@@ -13,7 +13,9 @@ of one warm optimizer (no process start-up) and the start-up cost of two workers
 as the stage starts them here, and spawned, as on macOS or from a threaded process), from
 which the time of a 2048-grasp D on 2 cores is estimated; then that time measured: a
 full-size D of the same object and hand optimized on 2 workers for each of the object's
-intents, and the L_grasp goal checked on Barrett's and human20's full-size D too. Run as
+intents, and the L_grasp goal checked on Barrett's and human20's full-size D too. Last, looser
+stopping tolerances on that D, and a screen on the loosest: what they save against which
+grasps they rank on top. Run as
 ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
@@ -50,6 +52,13 @@ DAMPING_SWEEP = (25.0, 3.0, 1.0, 0.3)
 """Initial LM damping values compared on the same D (25: the authors', the default)."""
 BASELINE_GRASPS = 6
 """Grasps solved by the scipy baseline (it is slow: one objective call per FD column)."""
+TOLERANCE_SWEEP = (0.02, 0.05)
+"""Looser stops (``OptimizeParams.relative_tolerance``, default 0.01) run on the full-size D
+of the first intent: what ending each descent sooner saves, and what it does to the
+grasps that rank on top."""
+SCREEN_SHARE = 0.1
+"""Share of D, lowest L first, that the screen (the loosest stop's run) hands on to be
+optimized again from where it stopped, at the default tolerance."""
 
 
 class FixedResidual:
@@ -149,6 +158,19 @@ def hand_quality_row(label: str, result, seconds: float, dense_mm: np.ndarray) -
             f"{100 * np.mean(dense_mm > 2.0):.1f} %", float(dense_mm.max())]
 
 
+def tolerance_row(label: str, result, seconds: float, reference_top: np.ndarray, top_k: int) -> list:
+    """A row of the stopping-tolerance table: rate, iterations, L, and how many of the
+    default run's top ``top_k`` grasps (indices into D) this run ranks in its own top."""
+    from pipeline.rank import ranking_order
+
+    residual = result.scores["residual"]
+    top = ranking_order(residual)[:top_k]
+    decreased = result.scores["l_grasp"] < result.scores["l_grasp_initial"]
+    return [label, len(residual), seconds, len(residual) / seconds, float(np.mean(result.scores["iterations"])),
+            float(np.median(residual)), float(residual[top[0]]), float(np.median(residual[top])),
+            f"{len(set(top.tolist()) & set(reference_top.tolist()))} / {top_k}", f"{100 * decreased.mean():.1f} %"]
+
+
 def cpu_seconds() -> float:
     """CPU time of this process and of its finished children (the workers), seconds."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -172,8 +194,10 @@ def main() -> None:
         ContactParams,
         OptimizeParams,
         PrepareParams,
+        RankParams,
         SampleParams,
     )
+    from pipeline.rank import ranking_order
     from pipeline.sample import release_workers, sample_grasps
     from pipeline.sdf import portable_sdf
     from pipeline.tasks import ContactPoints, HandGeometry
@@ -335,6 +359,7 @@ def main() -> None:
         full_start = worker_context().get_start_method()
         full_rows = []
         full_rates = {}
+        full_defaults = {}  # intent -> (the stage default's result, seconds)
         hand_rows = []  # the L_grasp goal per hand: Allegro's from this loop, the others' below
         # The stage's defaults, then the same D without the guard points and box-edge samples
         # (the optimizer before they were added): what the dense 2 mm bound costs, this run.
@@ -356,6 +381,40 @@ def main() -> None:
                               "met" if len(full_D) / seconds >= 50 else "not met"])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
+                full_defaults[intent] = (full, seconds)
+
+        # Looser stops on the same D: the time they save, and which grasps then rank on top
+        # (rank's top_k, against the default run's), as the rank and shake stages see them.
+        # The screen: the loosest run, then its lowest-L share optimized again from where
+        # it stopped at the default tolerance, every other grasp left at its loose result.
+        top_k = RankParams().top_k
+        screen_intent = FULL_SIZE_INTENTS[0]
+        reference, reference_seconds = full_defaults[screen_intent]
+        reference_top = ranking_order(reference.scores["residual"])[:top_k]
+        tolerance_rows = [tolerance_row(f"{params.relative_tolerance:g} (default)", reference, reference_seconds,
+                                        reference_top, top_k)]
+        for tolerance in TOLERANCE_SWEEP:
+            start = time.perf_counter()
+            loose = optimize_grasps(obj, contact_maps[screen_intent], full_D, hand, tmp / f"opt_tolerance_{tolerance}",
+                                    dataclasses.replace(params, relative_tolerance=tolerance), seed=0, workers=2)
+            loose_seconds = time.perf_counter() - start
+            tolerance_rows.append(tolerance_row(f"{tolerance:g}", loose, loose_seconds, reference_top, top_k))
+        handed_on = ranking_order(loose.scores["residual"])[:int(np.ceil(SCREEN_SHARE * len(full_D)))]
+        start = time.perf_counter()
+        refined = optimize_grasps(obj, contact_maps[screen_intent], loose.subset(handed_on), hand,
+                                  tmp / "opt_screen_refined", params, seed=0, workers=2)
+        refine_seconds = time.perf_counter() - start
+        screened = dataclasses.replace(loose, scores={name: values.copy() for name, values in loose.scores.items()})
+        for name in ("residual", "l_grasp", "iterations"):
+            screened.scores[name][handed_on] = refined.scores[name] + (
+                loose.scores[name][handed_on] if name == "iterations" else 0)
+        tolerance_rows.append(tolerance_row(
+            f"{TOLERANCE_SWEEP[-1]:g}, then its {100 * SCREEN_SHARE:g} % of lowest L at {params.relative_tolerance:g}",
+            screened, loose_seconds + refine_seconds, reference_top, top_k))
+        default_top_in_screen = np.sort(
+            np.argsort(ranking_order(loose.scores["residual"]))[reference_top]) + 1
+        # How far the default run's top grasps travelled from their starts, against all of D.
+        travel_mm = 1e3 * np.linalg.norm(reference.palm_pos - full_D.palm_pos, axis=1)
 
         # The L_grasp goal on the other hands' full-size D, the stage's defaults (untimed goal:
         # the rates are for scale).
@@ -456,6 +515,23 @@ cores for Allegro.
 
 The stage keeps the authors' 25 (`OptimizeParams.lm_damping`); the damping adapts per grasp
 after the first step, so the initial value mostly decides how far the first steps go.
+
+## Stopping tolerance, full-size D (intent `{screen_intent}`, 2 workers each)
+
+A descent stops once a step lowers L by less than the relative tolerance times the part of
+L a step can lower (`OptimizeParams.relative_tolerance`). *Top {top_k} shared* counts the
+grasps of the default run's top {top_k} (rank's `top_k`, what the shake stage tests) that
+this run also ranks in its top {top_k}. The last row is a screen: the loosest run, then its
+{100 * SCREEN_SHARE:g} % of lowest L ({len(handed_on)} grasps) optimized again from where they stopped, at the
+default tolerance ({refine_seconds:.1f} s of its time).
+
+{markdown_table(["relative tolerance", "grasps", "seconds", "grasps/s", "mean iterations", "median L", "best L",
+                 f"median L of its top {top_k}", f"top {top_k} shared with the default's", "L_grasp decreased"],
+                tolerance_rows)}
+
+The default run's top {top_k} stand at ranks {", ".join(str(int(r)) for r in default_top_in_screen)} of
+{len(full_D)} in the loosest run. Their palms moved a median {np.median(travel_mm[reference_top]):.0f} mm from their
+starts, against {np.median(travel_mm):.0f} mm over all of D (the default run).
 """
     path = write_report("optimize", "optimize: throughput and residuals vs scipy least_squares", body)
     print(path.read_text())
