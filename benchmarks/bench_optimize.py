@@ -393,24 +393,27 @@ def main() -> None:
         reference_top = ranking_order(reference.scores["residual"])[:top_k]
         tolerance_rows = [tolerance_row(f"{params.relative_tolerance:g} (default)", reference, reference_seconds,
                                         reference_top, top_k)]
+        loose_runs = {}  # tolerance -> (result, seconds)
         for tolerance in TOLERANCE_SWEEP:
             start = time.perf_counter()
-            loose = optimize_grasps(obj, contact_maps[screen_intent], full_D, hand, tmp / f"opt_tolerance_{tolerance}",
-                                    dataclasses.replace(params, relative_tolerance=tolerance), seed=0, workers=2)
-            loose_seconds = time.perf_counter() - start
-            tolerance_rows.append(tolerance_row(f"{tolerance:g}", loose, loose_seconds, reference_top, top_k))
+            loose_run = optimize_grasps(obj, contact_maps[screen_intent], full_D, hand, tmp / f"opt_tolerance_{tolerance}",
+                                      dataclasses.replace(params, relative_tolerance=tolerance), seed=0, workers=2)
+            loose_runs[tolerance] = (loose_run, time.perf_counter() - start)
+            tolerance_rows.append(tolerance_row(f"{tolerance:g}", *loose_runs[tolerance], reference_top, top_k))
+        loosest = max(TOLERANCE_SWEEP)
+        loose, loosest_seconds = loose_runs[loosest]
         handed_on = ranking_order(loose.scores["residual"])[:int(np.ceil(SCREEN_SHARE * len(full_D)))]
         start = time.perf_counter()
         refined = optimize_grasps(obj, contact_maps[screen_intent], loose.subset(handed_on), hand,
                                   tmp / "opt_screen_refined", params, seed=0, workers=2)
         refine_seconds = time.perf_counter() - start
         screened = dataclasses.replace(loose, scores={name: values.copy() for name, values in loose.scores.items()})
-        for name in ("residual", "l_grasp", "iterations"):
-            screened.scores[name][handed_on] = refined.scores[name] + (
-                loose.scores[name][handed_on] if name == "iterations" else 0)
+        screened.scores["residual"][handed_on] = refined.scores["residual"]
+        screened.scores["l_grasp"][handed_on] = refined.scores["l_grasp"]
+        screened.scores["iterations"][handed_on] += refined.scores["iterations"]  # both passes' QP solves
         tolerance_rows.append(tolerance_row(
-            f"{TOLERANCE_SWEEP[-1]:g}, then its {100 * SCREEN_SHARE:g} % of lowest L at {params.relative_tolerance:g}",
-            screened, loose_seconds + refine_seconds, reference_top, top_k))
+            f"{loosest:g}, then its {100 * SCREEN_SHARE:g} % of lowest L at {params.relative_tolerance:g}",
+            screened, loosest_seconds + refine_seconds, reference_top, top_k))
         default_top_in_screen = np.sort(
             np.argsort(ranking_order(loose.scores["residual"]))[reference_top]) + 1
         # How far the default run's top grasps travelled from their starts, against all of D.
