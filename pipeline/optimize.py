@@ -6,7 +6,7 @@ minimized by Levenberg-Marquardt steps, each one ``mink.solve_ik`` QP (assembled
 give their weighted residuals and analytic Jacobians, stacked into one QP that daqp
 solves with, as inequalities, the joint limits (``ConfigurationLimit``), hard
 hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on the step
-(``tasks.StepLimit``), and the joint couplings (``EqualityConstraintTask``) as equalities.
+(``tasks.StepLimit``); a coupled hand's unknowns are its independent DOFs (below).
 
 - Damping starts at the authors' 25 (added to the diagonal of J^T J), is divided by
   ``lm_decrease`` after an accepted step and multiplied by ``lm_increase`` (step retried)
@@ -33,11 +33,16 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   the one whose contact reproduces the map best: ``GraspOptimizer.map_fit``);
   ``iterations`` counts the QP solves of all starts.
 
-Couplings (Barrett) are hard equality rows of the QP rather than a reduced DOF space:
-the tasks keep one Jacobian layout (MuJoCo's nv columns) for every hand, the coupled
-joints keep their own limits as inequalities, and MuJoCo's equality residual corrects any
-drift; the result lies in the coupled subspace to the QP's tolerance, and the
-independent DOFs are read back with ``hand.dofs_from_joints``.
+Coupled hands (Barrett) are optimized in their independent DOFs: where every equality of
+the model is a linear joint coupling (:func:`coupling_basis`), the QP's unknown is the
+velocity of the palm and the independent joints, z, with the full step dq = T z. The tasks
+keep one Jacobian layout (MuJoCo's nv columns) for every hand and the QP takes their rows
+times T; the coupled joints keep their own limits as inequalities (rows times T), and the
+damping stays the one on dq (T^T T). Restricted to its feasible set, the QP with the
+couplings as equality rows (``mink.solve_ik`` with ``EqualityConstraintTask``, which
+another ``solver`` still uses) is this one, so the step is the same
+(tests/test_optimize.py), in 4 fewer unknowns and 4 fewer rows for Barrett. The start is
+put on the couplings (:meth:`GraspOptimizer.clip_to_limits`) and every step keeps it there.
 
 Grasps run in worker processes (``workers``), each holding one optimizer; they are forked
 where that is safe (``pipeline.workers.worker_context``), so they start with this process's
@@ -151,6 +156,7 @@ class GraspOptimizer:
                                                 step_bound=step_limit.bound))
         self.constraints = ([mink.EqualityConstraintTask(model, cost=params.coupling_cost)]
                             if model.neq > 0 else [])
+        self._couplings = coupling_basis(model)
         limited = model.jnt_limited.astype(bool) & np.isin(model.jnt_type, (2, 3))
         self._limited_adr = model.jnt_qposadr[limited]
         self._limited_range = model.jnt_range[limited]
@@ -209,7 +215,9 @@ class GraspOptimizer:
         stacked weighted Jacobians W and residuals e: H = W^T W + damping I, c = -e^T W; the
         limits' inequality rows and the constraints' equality rows in mink's order) and
         handed to daqp as qpsolvers hands it over: the same problem and the same step
-        (tests/test_optimize.py), without the generic layers' per-call cost.
+        (tests/test_optimize.py), without the generic layers' per-call cost. For a coupled
+        hand the unknown is z with dq = T z (:class:`CouplingBasis`): W T, the rows times T,
+        damping T^T T and no equality rows, the same step again.
         """
         configuration = self.configuration
         if self.params.solver != "daqp":
@@ -218,32 +226,42 @@ class GraspOptimizer:
                                      limits=self.limits, constraints=self.constraints)
             except mink.NoSolutionFound:
                 return None
-        nv = configuration.model.nv
+        couplings = self._couplings
         residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
         W = np.vstack([r[0] for r in residuals])
+        if couplings is not None:
+            W = W @ couplings.basis
+        n = W.shape[1]
         H = W.T @ W
         c = -(np.concatenate([r[1] for r in residuals]) @ W)
-        H.flat[:: nv + 1] += damping + sum(r[2] for r in residuals)
+        diagonal = damping + sum(r[2] for r in residuals)
+        if couplings is None:
+            H.flat[:: n + 1] += diagonal
+        else:
+            H += diagonal * couplings.gram
         rows, bounds = [], []
         for limit in self.limits:
             inequality = limit.compute_qp_inequalities(configuration, 1.0)
             if not inequality.inactive:
-                rows.append(inequality.G)
+                rows.append(inequality.G if couplings is None else inequality.G @ couplings.basis)
                 bounds.append(inequality.h)
         n_inequalities = sum(len(h) for h in bounds)
-        for task in self.constraints:
-            rows.append(task.compute_jacobian(configuration))
-            bounds.append(-task.gain * task.compute_error(configuration))
+        if couplings is None:
+            for task in self.constraints:
+                rows.append(task.compute_jacobian(configuration))
+                bounds.append(-task.gain * task.compute_error(configuration))
         if rows:
             A = np.vstack(rows)
             upper = np.hstack(bounds)
         else:
-            A, upper = np.zeros((0, nv)), np.zeros(0)
+            A, upper = np.zeros((0, n)), np.zeros(0)
         lower = np.full(len(upper), -1e30)
         sense = np.zeros(len(upper), dtype=ctypes.c_int)
         sense[n_inequalities:] = 5  # equality rows
         x, _, exitflag, _ = daqp.solve(H, c, A, upper, lower, sense)
-        return np.asarray(x) if exitflag > 0 else None
+        if exitflag <= 0:
+            return None
+        return np.asarray(x) if couplings is None else couplings.basis @ np.asarray(x)
 
     def scores(self) -> tuple[float, float, float]:
         """(:meth:`objective`, :meth:`true_objective`, :meth:`penetration_mm`) at the current
@@ -257,10 +275,13 @@ class GraspOptimizer:
         return float(frozen), float(true), depth
 
     def clip_to_limits(self, qpos: np.ndarray) -> np.ndarray:
-        """A copy of qpos with hinge/slide joints inside their ranges (mink needs it)."""
+        """A copy of qpos with hinge/slide joints inside their ranges (mink needs it) and, for
+        a coupled hand, every coupled joint where its driver puts it."""
         qpos = np.array(qpos, dtype=float)
         qpos[self._limited_adr] = np.clip(qpos[self._limited_adr], self._limited_range[:, 0],
                                           self._limited_range[:, 1])
+        if self._couplings is not None:
+            qpos = self._couplings.couple(qpos)
         quat = qpos[3:7]
         qpos[3:7] = quat / np.linalg.norm(quat)
         return qpos
@@ -420,6 +441,112 @@ class GraspOptimizer:
         self._unfreeze()
         self.configuration.update(np.asarray(qpos, dtype=float))
         return self.objective(), self.contact_task.l_grasp(self.configuration)
+
+
+@dataclasses.dataclass(frozen=True)
+class CouplingBasis:
+    """A model's linear joint couplings as a basis of the velocities that keep them.
+
+    With u = q - qpos0 (MuJoCo's joint equality acts on it), a coupled joint f follows an
+    independent joint d as u_f = offset + ratio * u_d (chains resolved), or is held at
+    u_f = offset where it follows none.
+
+    Attributes:
+        basis: (nv, nz) T: every velocity dq = T z that keeps the couplings, z the
+            velocities of the DOFs that follow no other (palm included), in nv order.
+        gram: (nz, nz) T^T T (a damping d on dq is d T^T T on z).
+        follower_adr: (F,) qpos addresses of the coupled joints.
+        driver_adr: (F,) qpos address of the joint each follows (-1: none).
+        ratio: (F,) du_f / du_d.
+        offset: (F,) u_f at u_d = 0, radians or metres.
+        driver_lower, driver_upper: (F,) range of each follower's driver within which
+            the driver and every joint coupled to it stay inside their ranges.
+        qpos0: (nq,) the model's qpos0.
+    """
+
+    basis: np.ndarray
+    gram: np.ndarray
+    follower_adr: np.ndarray
+    driver_adr: np.ndarray
+    ratio: np.ndarray
+    offset: np.ndarray
+    driver_lower: np.ndarray
+    driver_upper: np.ndarray
+    qpos0: np.ndarray
+
+    def couple(self, qpos: np.ndarray) -> np.ndarray:
+        """A copy of ``qpos`` (nq,) with each driver clipped to its coupled range and every
+        coupled joint set from it."""
+        qpos = np.array(qpos, dtype=float)
+        driven = self.driver_adr >= 0
+        drivers = self.driver_adr[driven]
+        qpos[drivers] = np.clip(qpos[drivers], self.driver_lower[driven], self.driver_upper[driven])
+        u_driver = np.where(driven, qpos[self.driver_adr] - self.qpos0[self.driver_adr], 0.0)
+        qpos[self.follower_adr] = self.qpos0[self.follower_adr] + self.offset + self.ratio * u_driver
+        return qpos
+
+
+def coupling_basis(model: mujoco.MjModel) -> CouplingBasis | None:
+    """The couplings of ``model`` as a :class:`CouplingBasis`, or None where it has no
+    equality or one that is not an active linear coupling of hinge/slide joints (the
+    optimizer then keeps the couplings as equality rows of its QP).
+
+    Raises:
+        StageError: the couplings form a cycle.
+    """
+    if model.neq == 0:
+        return None
+    one_dof = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    follows: dict[int, tuple[int, float, float]] = {}  # joint -> (driver joint or -1, c0, c1)
+    for i in range(model.neq):
+        joint, driver = int(model.eq_obj1id[i]), int(model.eq_obj2id[i])
+        if (model.eq_type[i] != mujoco.mjtEq.mjEQ_JOINT or not model.eq_active0[i]
+                or np.any(model.eq_data[i, 2:5] != 0.0) or joint in follows
+                or any(int(model.jnt_type[j]) not in one_dof for j in (joint, driver) if j >= 0)):
+            return None
+        follows[joint] = (driver, float(model.eq_data[i, 0]), float(model.eq_data[i, 1]))
+
+    def resolved(joint: int) -> tuple[int, float, float]:
+        driver, offset, ratio, seen = joint, 0.0, 1.0, set()
+        while driver in follows:
+            if driver in seen:
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, driver)
+                raise StageError(f"joint couplings form a cycle through '{name}': couple every joint to an "
+                                 "independent one")
+            seen.add(driver)
+            upstream, c0, c1 = follows[driver]
+            offset, ratio, driver = offset + ratio * c0, ratio * c1, upstream
+        return driver, offset, ratio
+
+    followers = sorted(follows)
+    chains = [resolved(j) for j in followers]
+    follower_dof = {int(model.jnt_dofadr[j]): chain for j, chain in zip(followers, chains)}
+    free = [v for v in range(model.nv) if v not in follower_dof]
+    column = {v: k for k, v in enumerate(free)}
+    basis = np.zeros((model.nv, len(free)))
+    basis[free, range(len(free))] = 1.0
+    for dof, (driver, _, ratio) in follower_dof.items():
+        if driver >= 0:
+            basis[dof, column[int(model.jnt_dofadr[driver])]] = ratio
+    qpos0 = model.qpos0.copy()
+    driver_adr = np.array([model.jnt_qposadr[d] if d >= 0 else -1 for d, _, _ in chains], dtype=int)
+    offset = np.array([c[1] for c in chains])
+    ratio = np.array([c[2] for c in chains])
+    lower, upper = np.full(len(chains), -np.inf), np.full(len(chains), np.inf)
+    for i, (joint, (driver, _, _)) in enumerate(zip(followers, chains)):
+        if driver < 0:
+            continue
+        # The driver's own range, narrowed by every joint that follows it.
+        for other, (other_driver, c0, c1) in zip([driver, *followers], [(driver, 0.0, 1.0), *chains]):
+            if other_driver != driver or not model.jnt_limited[other]:
+                continue
+            bounds = (model.jnt_range[other] - qpos0[model.jnt_qposadr[other]] - c0) / c1
+            lower[i], upper[i] = max(lower[i], bounds.min()), min(upper[i], bounds.max())
+        lower[i] += qpos0[driver_adr[i]]
+        upper[i] += qpos0[driver_adr[i]]
+    return CouplingBasis(basis=basis, gram=basis.T @ basis,
+                         follower_adr=model.jnt_qposadr[followers].astype(int), driver_adr=driver_adr,
+                         ratio=ratio, offset=offset, driver_lower=lower, driver_upper=upper, qpos0=qpos0)
 
 
 def guard_points(object_sdf: Any, params: OptimizeParams) -> ContactPoints | None:

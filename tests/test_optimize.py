@@ -113,9 +113,9 @@ def test_joint_limits_and_couplings_hold(optimized):
     hand, result = optimized.hand, optimized.result
     assert np.all(result.joints >= hand.joint_lower - 1e-6)
     assert np.all(result.joints <= hand.joint_upper + 1e-6)
-    # joints = A @ dofs + b: the coupled joints follow their drivers (Barrett) to 1e-4 rad.
+    # joints = A @ dofs + b: the coupled joints follow their drivers (Barrett) to rounding.
     rebuilt = hand.joints_from_dofs(hand.dofs_from_joints(result.joints))
-    assert np.abs(rebuilt - result.joints).max() < 1e-4
+    assert np.abs(rebuilt - result.joints).max() < 1e-12
     assert np.allclose(np.linalg.norm(result.palm_quat, axis=1), 1.0)
 
 
@@ -158,8 +158,9 @@ def test_objective_never_increases(mug):
 @pytest.mark.parametrize("hand_name", ["allegro", "barrett"])
 def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
     """GraspOptimizer.step assembles mink's QP itself and calls daqp: at D-like starts,
-    with the damping large and small and Barrett's couplings as equality rows, its step
-    equals mink.solve_ik's with the same tasks, limits and constraints."""
+    with the damping large and small, its step equals mink.solve_ik's with the same tasks,
+    limits and constraints. For Barrett ours is the QP in the independent DOFs and mink's
+    the one with the couplings as equality rows: the same problem, so the same step."""
     import mink
 
     hand = load_hand(hand_name)
@@ -168,19 +169,94 @@ def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
     optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params),
                                ContactPoints.select(contact_map, params, 0), mug.sdf, params)
     assert bool(optimizer.constraints) == (hand_name == "barrett")
+    assert (optimizer._couplings is not None) == (hand_name == "barrett")
     compared = 0
-    for qpos in grasp_qpos(hand, grasps_around(mug, hand, 3, seed=5)):
+    for qpos in grasp_qpos(hand, grasps_around(mug, hand, 4, seed=5)):
         optimizer.configuration.update(optimizer.clip_to_limits(qpos))
         optimizer._freeze()
+        if optimizer.objective() - optimizer.parked_cost() <= 0.0:
+            continue  # nothing within reach pulls: both steps are zero
         for damping in (25.0, 1e-3):
             ours = optimizer.step(damping)
             theirs = mink.solve_ik(optimizer.configuration, optimizer.tasks, 1.0, "daqp", damping=damping,
                                    limits=optimizer.limits, constraints=optimizer.constraints)
             assert ours is not None
             np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
-            assert np.abs(ours).max() > 0  # a real step, not the trivial one
+            assert np.abs(ours).max() > 1e-4  # a real step, not the trivial one
             compared += 1
-    assert compared == 6
+    assert compared >= 4
+
+
+def test_coupled_hand_steps_keep_the_couplings_exactly(mug):
+    """Barrett's steps live in its independent DOFs: every coupled joint moves with its
+    driver by the coupling's ratio, so the couplings hold to rounding after any step
+    (with equality rows they held to the QP solver's tolerance), and a start off the
+    couplings is put on them."""
+    hand = load_hand("barrett")
+    params = OptimizeParams()
+    contact_map = region_contact_map(mug, np.array([0.03, -0.05, -0.01]), np.array([0.09, 0.05, 0.1]))
+    optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params),
+                               ContactPoints.select(contact_map, params, 0), mug.sdf, params)
+    couplings = optimizer._couplings
+    assert couplings.basis.shape == (hand.model.nv, 6 + hand.num_dofs)
+    joint_dof = hand.model.jnt_dofadr[hand.joint_ids]
+    for qpos in grasp_qpos(hand, grasps_around(mug, hand, 3, seed=5)):
+        optimizer.configuration.update(optimizer.clip_to_limits(qpos))
+        optimizer._freeze()
+        step = optimizer.step(1e-3)
+        # dq of the joints = A dq of the DOFs, A the card's coupling matrix.
+        joint_step = step[joint_dof]
+        dof_step = joint_step[[hand.joint_names.index(n) for n in hand.dof_names]]
+        np.testing.assert_allclose(joint_step, hand.coupling_matrix @ dof_step, rtol=0, atol=1e-15)
+    off = grasp_qpos(hand, grasps_around(mug, hand, 1, seed=5))[0]
+    off[hand.joint_qpos_adr] += np.linspace(-0.2, 0.2, hand.num_joints)
+    joints = optimizer.clip_to_limits(off)[hand.joint_qpos_adr]
+    np.testing.assert_allclose(hand.joints_from_dofs(hand.dofs_from_joints(joints)), joints, rtol=0, atol=1e-12)
+    assert np.all((joints >= hand.joint_lower) & (joints <= hand.joint_upper))
+
+
+CHAIN_MJCF = """
+<mujoco>
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="palm"><freejoint/><geom size="0.01"/>
+      <body><joint name="a" range="-1 1"/><geom size="0.01"/>
+        <body><joint name="b" range="-0.5 0.5"/><geom size="0.01"/>
+          <body><joint name="c" range="-2 2"/><geom size="0.01"/></body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <equality>
+    <joint joint1="b" joint2="a" polycoef="0.1 0.5 {quadratic} 0 0"/>
+    <joint joint1="c" joint2="b" polycoef="0.2 2 0 0 0"/>
+  </equality>
+</mujoco>
+"""
+
+
+def test_coupling_basis_resolves_chains_and_refuses_nonlinear_couplings():
+    """c follows b follows a: c = 0.2 + 2 (0.1 + 0.5 a) = 0.4 + a, so a's column of T holds
+    (1, 0.5, 1); b's range [-0.5, 0.5] narrows a to [-1, 0.8]. A quadratic term is no
+    linear coupling: no basis (the QP keeps equality rows)."""
+    import mujoco
+
+    from pipeline.optimize import coupling_basis
+
+    model = mujoco.MjModel.from_xml_string(CHAIN_MJCF.format(quadratic=0))
+    couplings = coupling_basis(model)
+    assert couplings.basis.shape == (9, 7)
+    np.testing.assert_allclose(couplings.basis[6:, 6], [1.0, 0.5, 1.0])
+    np.testing.assert_allclose(couplings.basis[:6, :6], np.eye(6))
+    qpos = model.qpos0.copy()
+    qpos[7:] = [0.95, 0.0, 0.0]
+    coupled = couplings.couple(qpos)
+    np.testing.assert_allclose(coupled[7:], [0.8, 0.5, 1.2])
+    data = mujoco.MjData(model)
+    data.qpos[:] = coupled
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.efc_pos[data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY], 0.0, atol=1e-12)
+    assert coupling_basis(mujoco.MjModel.from_xml_string(CHAIN_MJCF.format(quadratic=0.3))) is None
 
 
 @pytest.mark.parametrize("method", START_METHODS)

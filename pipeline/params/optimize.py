@@ -197,8 +197,10 @@ class OptimizeParams:
     solver: str = "daqp"
     """QP solver for ``mink.solve_ik`` (measured in benchmarks/bench_optimize.py)."""
     coupling_cost: float = 1.0
-    """Cost of mink's EqualityConstraintTask; couplings are hard QP equalities, the cost
-    only scales the feedback that removes drift."""
+    """Cost of mink's EqualityConstraintTask, which holds the couplings as hard QP
+    equalities where the optimizer does not step in the independent DOFs (a ``solver``
+    other than daqp, or a model whose equalities are not all linear joint couplings); the
+    cost only scales the feedback that removes drift."""
 
     def __post_init__(self) -> None:
         if self.restart_choice not in RESTART_CHOICES:
