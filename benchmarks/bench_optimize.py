@@ -15,12 +15,14 @@ which the time of a 2048-grasp D on 2 cores is estimated; then that time measure
 full-size D of the same object and hand optimized on 2 workers for each of the object's
 intents, and the L_grasp goal checked on Barrett's and human20's full-size D too. Last, looser
 stopping tolerances on that D, and a screen on the loosest: what they save against which
-grasps they rank on top. Run as
-``.venv/bin/python -m benchmarks.bench_optimize``.
+grasps they rank on top. And where one QP solve's time goes: the compiled kernels, daqp and
+MuJoCo against the Python around them, which bounds what removing that Python could gain.
+Run as ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import multiprocessing
@@ -177,6 +179,60 @@ def cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
+def time_split(optimizer, qpos: np.ndarray) -> tuple[float, float, list[tuple[str, float, float]]]:
+    """Optimizes every configuration of ``qpos`` (M, nq) with one BLAS thread, a timer around
+    every call of a compiled kernel (``pipeline.kernels``), daqp and MuJoCo.
+
+    Returns:
+        (ms per QP solve, the timed calls' share of the wall time, and per callee its name
+        (a kernel's, ``daqp.solve``, ``mujoco.mj_...``), ms per QP solve and calls per QP
+        solve, largest first). The timers add their own
+        cost to the untimed side, so the share is a lower bound.
+    """
+    import daqp
+    from numba.core.registry import CPUDispatcher
+
+    from pipeline import kernels
+    from pipeline.threads import one_blas_thread
+
+    seconds: collections.Counter = collections.Counter()
+    calls: collections.Counter = collections.Counter()
+    replaced = []
+
+    def timed(module, name: str) -> None:
+        function = getattr(module, name)
+        label = name if module is kernels else f"{module.__name__}.{name}"
+
+        def call(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                seconds[label] += time.perf_counter() - start
+                calls[label] += 1
+
+        replaced.append((module, name, function))
+        setattr(module, name, call)
+
+    try:
+        for name in dir(kernels):
+            if isinstance(getattr(kernels, name), CPUDispatcher):
+                timed(kernels, name)
+        timed(daqp, "solve")
+        for name in dir(mujoco):
+            if name.startswith("mj_") and callable(getattr(mujoco, name)):
+                timed(mujoco, name)
+        with one_blas_thread():
+            start = time.perf_counter()
+            solves = sum(optimizer.optimize(q).iterations for q in qpos)
+            wall = time.perf_counter() - start
+    finally:
+        for module, name, function in replaced:
+            setattr(module, name, function)
+    items = [(name, 1e3 * seconds[name] / solves, calls[name] / solves) for name, _ in seconds.most_common()]
+    return 1e3 * wall / solves, sum(seconds.values()) / wall, items
+
+
 def main() -> None:
     import pipeline.optimize as optimize_module
     from pipeline import kernels
@@ -309,6 +365,14 @@ def main() -> None:
         startup = startups[stage_start]
         same = (np.array_equal([r.residual for r in warm_results], runs[2].scores["residual"])
                 and np.array_equal([r.penetration_mm for r in warm_results], runs[2].scores["penetration_mm"]))
+
+        # Where a QP solve's time goes, per intent, on the same warm problem.
+        split = {}
+        for intent in FULL_SIZE_INTENTS:
+            split_optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_maps[intent], params, 0),
+                                             obj.sdf, params)
+            split_optimizer.optimize(all_qpos[0])
+            split[intent] = time_split(split_optimizer, all_qpos)
 
         # Baseline: the same objective with scipy, on the first grasps of D.
         optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
@@ -535,6 +599,24 @@ default tolerance ({refine_seconds:.1f} s of its time).
 The default run's top {top_k} stand at ranks {", ".join(str(int(r)) for r in default_top_in_screen)} of
 {len(full_D)} in the loosest run. Their palms moved a median {np.median(travel_mm[reference_top]):.0f} mm from their
 starts, against {np.median(travel_mm):.0f} mm over all of D (the default run).
+
+## Where a QP solve's time goes (one warm optimizer, one BLAS thread, the D above)
+
+A timer around every call of a compiled kernel (`pipeline/kernels.py`), daqp and MuJoCo
+(`time_split`); the rest is the Python around them (mink's configuration, the tasks' and the
+LM loop's bookkeeping, the timers' own cost). Removed altogether, that rest would shorten a
+solve to the timed part: the last column is the full-size rate above divided by the timed share,
+what the stage could reach with no Python left at all.
+
+{markdown_table(["intent", "grasps", "ms per QP solve", "timed: kernels, daqp, MuJoCo", "the rest",
+                 "full-size grasps/s", "with no Python at all (at most)"],
+                [[intent, len(all_qpos), split[intent][0], f"{100 * split[intent][1]:.0f} %",
+                  f"{100 * (1 - split[intent][1]):.0f} %", full_rates[intent, False],
+                  full_rates[intent, False] / split[intent][1]] for intent in FULL_SIZE_INTENTS])}
+
+The largest timed callees, intent `{FULL_SIZE_INTENTS[0]}`:
+
+{markdown_table(["callee", "ms per QP solve", "calls per QP solve"], split[FULL_SIZE_INTENTS[0]][2][:10])}
 """
     path = write_report("optimize", "optimize: throughput and residuals vs scipy least_squares", body)
     print(path.read_text())
