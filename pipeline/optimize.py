@@ -489,7 +489,9 @@ class CouplingBasis:
 def coupling_basis(model: mujoco.MjModel) -> CouplingBasis | None:
     """The couplings of ``model`` as a :class:`CouplingBasis`, or None where it has no
     equality or one that is not an active linear coupling of hinge/slide joints (the
-    optimizer then keeps the couplings as equality rows of its QP).
+    optimizer then keeps the couplings as equality rows of its QP). It reads the model, not
+    the hand card's coupling matrix: the optimizer sees only the model, whose MJCF may hold
+    couplings that the card leaves out, and MuJoCo holds the grasp to all of them.
 
     Raises:
         StageError: the couplings form a cycle.
@@ -533,7 +535,7 @@ def coupling_basis(model: mujoco.MjModel) -> CouplingBasis | None:
     offset = np.array([c[1] for c in chains])
     ratio = np.array([c[2] for c in chains])
     lower, upper = np.full(len(chains), -np.inf), np.full(len(chains), np.inf)
-    for i, (joint, (driver, _, _)) in enumerate(zip(followers, chains)):
+    for i, (driver, _, _) in enumerate(chains):
         if driver < 0:
             continue
         # The driver's own range, narrowed by every joint that follows it.
