@@ -312,8 +312,18 @@ def _coacd_child(in_path: str, out_path: str, options: dict, parent_pid: int) ->
     np.savez(out_path, **arrays)
 
 
-def convex_decomposition(mesh: trimesh.Trimesh, params: PrepareParams) -> tuple[list[trimesh.Trimesh], dict, list[str]]:
+def convex_decomposition(mesh: trimesh.Trimesh, params: PrepareParams,
+                         work_dir: Path | None = None) -> tuple[list[trimesh.Trimesh], dict, list[str]]:
     """Convex pieces of ``mesh`` from CoACD in a child process, or its convex hull.
+
+    Args:
+        mesh: the checked surface.
+        params: the CoACD settings and timeout.
+        work_dir: where the child's input and output live while it runs (a folder of the
+            system's temporary directory if None). ``prepare_object`` passes its output
+            folder where it exists, as the stage engine's temporary folder does: a prepare
+            stopped by a signal leaves them there, for the engine's next run to clear,
+            instead of in the system's temporary directory.
 
     Returns:
         The pieces (each a convex hull), a status dict for info.json (status 'ok',
@@ -329,7 +339,7 @@ def convex_decomposition(mesh: trimesh.Trimesh, params: PrepareParams) -> tuple[
                    seed=params.coacd_seed)
     started = time.perf_counter()
     status, message, parts = "ok", "", []
-    with tempfile.TemporaryDirectory(prefix="contactgrasp-coacd-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="contactgrasp-coacd-", dir=work_dir) as tmp:
         in_path, out_path = os.path.join(tmp, "in.npz"), os.path.join(tmp, "out.npz")
         np.savez(in_path, vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces))
         # A fresh interpreter, not a fork: CoACD may abort() or hang, and a fork would copy the
@@ -445,7 +455,9 @@ def prepare_object(mesh_path: Path, name: str, out_dir: Path, params: PreparePar
         for text in warnings:
             log.warning(text)
         bar.advance()
-        parts, coacd_info, more = convex_decomposition(mesh, params)
+        # Not made early: a refused or failed prepare writes no folder.
+        parts, coacd_info, more = convex_decomposition(mesh, params,
+                                                       work_dir=out_dir if out_dir.is_dir() else None)
         for text in more:
             log.warning(text)
         warnings += more

@@ -175,13 +175,18 @@ def test_a_stopped_batch_leaves_no_process_running(tmp_path: Path, stop: signal.
     workers end, and so do their CoACD processes, which used to run on as orphans. CoACD
     is set to a finer decomposition here, which takes it over a minute on the mug (5.5 s
     at the defaults), so that an orphan would still be running when the test looks (the
-    bottle's takes longer still)."""
+    bottle's takes longer still). What CoACD was working on stays in the run directory,
+    where the stage's next run clears it (it used to stay in the system's temporary
+    directory)."""
     runs = tmp_path / "runs"
+    system_tmp = tmp_path / "tmp"  # the system's temporary directory, as the batch sees it
+    system_tmp.mkdir()
     slow_coacd = ["prepare.coacd_threshold=0.005", "prepare.coacd_max_parts=-1", "prepare.coacd_mcts_iterations=200"]
     batch = subprocess.Popen(
         [sys.executable, "-m", "pipeline.cli", "batch", "bottle", "mug", "--hands", "barrett", "--intents", "use",
          "--jobs", "2", "--no-report", "--runs-dir", str(runs), "--params", str(SMALL), "--set", *slow_coacd],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        env=dict(os.environ, TMPDIR=str(system_tmp)))
     started: list[int] = []
     try:
         deadline = time.monotonic() + 120.0
@@ -198,6 +203,10 @@ def test_a_stopped_batch_leaves_no_process_running(tmp_path: Path, stop: signal.
         while time.monotonic() < deadline and any(map(_running, started)):
             time.sleep(0.1)
         assert not [pid for pid in started if _running(pid)], "processes outlived the stopped batch"
+        # CoACD's input and output lie in the stage's temporary folder, which the next run
+        # clears, not in the system's temporary directory, which nothing clears.
+        assert not list(system_tmp.glob("contactgrasp-coacd-*"))
+        assert len(list(runs.glob("*/.prepare.tmp-*/contactgrasp-coacd-*/in.npz"))) == 2
         if stop == signal.SIGTERM:
             assert batch.returncode == 128 + signal.SIGTERM
             assert "terminated" in batch.stderr.read().decode()
