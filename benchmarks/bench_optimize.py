@@ -478,7 +478,7 @@ def main() -> None:
         tolerance_rows.append(tolerance_row(
             f"{loosest:g}, then its {100 * SCREEN_SHARE:g} % of lowest L at {params.relative_tolerance:g}",
             screened, loosest_seconds + refine_seconds, reference_top, top_k))
-        default_top_in_screen = np.sort(
+        default_top_in_loosest = np.sort(
             np.argsort(ranking_order(loose.scores["residual"]))[reference_top]) + 1
         # How far the default run's top grasps travelled from their starts, against all of D.
         travel_mm = 1e3 * np.linalg.norm(reference.palm_pos - full_D.palm_pos, axis=1)
@@ -596,7 +596,7 @@ default tolerance ({refine_seconds:.1f} s of its time).
                  f"median L of its top {top_k}", f"top {top_k} shared with the default's", "L_grasp decreased"],
                 tolerance_rows)}
 
-The default run's top {top_k} stand at ranks {", ".join(str(int(r)) for r in default_top_in_screen)} of
+The default run's top {top_k} stand at ranks {", ".join(str(int(r)) for r in default_top_in_loosest)} of
 {len(full_D)} in the loosest run. Their palms moved a median {np.median(travel_mm[reference_top]):.0f} mm from their
 starts, against {np.median(travel_mm):.0f} mm over all of D (the default run).
 

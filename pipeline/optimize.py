@@ -534,18 +534,23 @@ def coupling_basis(model: mujoco.MjModel) -> CouplingBasis | None:
     driver_adr = np.array([model.jnt_qposadr[d] if d >= 0 else -1 for d, _, _ in chains], dtype=int)
     offset = np.array([c[1] for c in chains])
     ratio = np.array([c[2] for c in chains])
-    lower, upper = np.full(len(chains), -np.inf), np.full(len(chains), np.inf)
-    for i, (driver, _, _) in enumerate(chains):
-        if driver < 0:
-            continue
-        # The driver's own range, narrowed by every joint that follows it.
-        for other, (other_driver, c0, c1) in zip([driver, *followers], [(driver, 0.0, 1.0), *chains]):
-            if other_driver != driver or not model.jnt_limited[other]:
-                continue
-            bounds = (model.jnt_range[other] - qpos0[model.jnt_qposadr[other]] - c0) / c1
-            lower[i], upper[i] = max(lower[i], bounds.min()), min(upper[i], bounds.max())
-        lower[i] += qpos0[driver_adr[i]]
-        upper[i] += qpos0[driver_adr[i]]
+
+    def driver_range(joint: int, c0: float, c1: float) -> tuple[float, float]:
+        """The driver's u range that keeps ``joint`` (u = c0 + c1 u_driver) inside its own."""
+        if not model.jnt_limited[joint]:
+            return -np.inf, np.inf
+        bounds = (model.jnt_range[joint] - qpos0[model.jnt_qposadr[joint]] - c0) / c1
+        return float(bounds.min()), float(bounds.max())
+
+    # Each driver's own range, narrowed by every joint that follows it.
+    ranges = {driver: driver_range(driver, 0.0, 1.0) for driver, _, _ in chains if driver >= 0}
+    for joint, (driver, c0, c1) in zip(followers, chains):
+        if driver >= 0:
+            lo, hi = driver_range(joint, c0, c1)
+            ranges[driver] = (max(ranges[driver][0], lo), min(ranges[driver][1], hi))
+    u0 = np.where(driver_adr >= 0, qpos0[driver_adr], 0.0)
+    lower = np.array([ranges[d][0] if d >= 0 else -np.inf for d, _, _ in chains]) + u0
+    upper = np.array([ranges[d][1] if d >= 0 else np.inf for d, _, _ in chains]) + u0
     return CouplingBasis(basis=basis, gram=basis.T @ basis,
                          follower_adr=model.jnt_qposadr[followers].astype(int), driver_adr=driver_adr,
                          ratio=ratio, offset=offset, driver_lower=lower, driver_upper=upper, qpos0=qpos0)
