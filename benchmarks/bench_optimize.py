@@ -58,6 +58,13 @@ TOLERANCE_SWEEP = (0.02, 0.05)
 """Looser stops (``OptimizeParams.relative_tolerance``, default 0.01) run on the full-size D
 of the first intent: what ending each descent sooner saves, and what it does to the
 grasps that rank on top."""
+RECHECK_SAMPLES_PER_CM2 = 100.0
+"""Density of the finer dense measure (1 mm apart) that rechecks the deepest grasps: the
+25-per-cm^2 measure's box edges lie where the optimizer's own edge samples do (both 2 mm
+apart), so on its own it cannot see an edge sinking in between them."""
+RECHECK_FROM_MM = 1.4
+"""Grasps whose 25-per-cm^2 dense depth exceeds this are rechecked at 1 mm (the finer
+measure is ~4x slower per grasp, too slow for all of a full-size D)."""
 SCREEN_SHARE = 0.1
 """Share of D, lowest L first, that the screen (the loosest stop's run) hands on to be
 optimized again from where it stopped, at the default tolerance."""
@@ -437,11 +444,18 @@ def main() -> None:
             full_rates[intent, bool(label)] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             dense = dense_penetration_mm(hand, obj, grasp_qpos(hand, full))  # untimed: a check
+            if label:
+                recheck = "-"
+            else:
+                deep = np.flatnonzero(dense > RECHECK_FROM_MM)
+                finer = dense_penetration_mm(hand, obj, grasp_qpos(hand, full)[deep],
+                                             samples_per_cm2=RECHECK_SAMPLES_PER_CM2) if deep.size else np.zeros(0)
+                recheck = f"{deep.size} / {finer.max(initial=0.0):.2f} / {np.count_nonzero(finer > 2.0)}"
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
-                              f"{100 * np.mean(dense > 2.0):.1f} %",
+                              f"{100 * np.mean(dense > 2.0):.1f} %", recheck,
                               "met" if len(full_D) / seconds >= 50 else "not met"])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
@@ -533,7 +547,8 @@ cores for Allegro.
 
 {markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",
                  "mean iterations", "L_grasp decreased", "max penetration mm",
-                 "dense depth mm: median / p90 / max", "dense depth > 2 mm", "goal >= 50 grasps/s"],
+                 "dense depth mm: median / p90 / max", "dense depth > 2 mm",
+                 f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm", "goal >= 50 grasps/s"],
                 full_rows)}
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
@@ -541,7 +556,10 @@ cores for Allegro.
   contact-map points in use and the guard points (every {1e3 * params.guard_spacing_m:g} mm on the object) inside a
   part. *Dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, every
   mesh edge included (`pipeline.optimize.dense_penetration_mm`, which matches MuJoCo's
-  contact depth on a convex object: tests/test_optimize.py). Without the guard points and
+  contact depth on a convex object: tests/test_optimize.py). Its box edges are sampled
+  every 2 mm, where the optimizer's own edge samples lie, so the grasps deeper than
+  {RECHECK_FROM_MM:g} mm on it are measured again at {RECHECK_SAMPLES_PER_CM2:g} per cm^2 (1 mm apart; the stage's
+  rows only). Without the guard points and
   edge samples a part sinks deeper between the samples. What the guard costs, this run:
   {", ".join(f"{intent} {full_rates[intent, True] / full_rates[intent, False]:.2f}x the time" for intent in FULL_SIZE_INTENTS)}
   of the optimizer without it.
