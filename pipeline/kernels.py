@@ -818,7 +818,9 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     """The grid part of ``tasks.PenetrationTask.object_queries`` in one pass.
 
     Geom centres inside the grid get the grid distance; a geom whose centre is farther
-    than its bounding radius + ``reach`` keeps no sample and no axis probe. The samples of
+    than its bounding radius + ``reach`` keeps no sample and no axis probe. Off the grid,
+    the centre's distance to the grid's box (which holds the object) stands in for it: a
+    palm can reach the object from a centre beyond the grid's padding. The samples of
     the other geoms (stored geom by geom: ``sample_start[g] + range(sample_count[g])``),
     then their axis probes (``probe_start``, ``probe_count``, ``probe_local``), that lie
     inside the grid, then the thumb point if inside, are looked up with :func:`grid_query`.
@@ -845,6 +847,13 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     close = np.zeros(g, dtype=np.bool_)
     for j in range(g):
         if not inside[j]:
+            off = 0.0
+            for k in range(3):
+                upper = origin[k] + (shape[k] - 1) * spacing
+                gap = max(origin[k] - centres[j, k], centres[j, k] - upper, 0.0)
+                off += gap * gap
+            if np.sqrt(off) < bound_radius[j] + reach:
+                close[j] = True
             continue
         if abs(centre_values[j, 0]) < band:
             return True, np.empty(0, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64), \

@@ -357,6 +357,15 @@ class ObjectSDF:
         u = (np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin) / self.spacing
         return np.all((u >= 0) & (u <= np.array(self.values.shape) - 1), axis=1)
 
+    def grid_box_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distance in metres from points (N, 3) to the grid's node box, 0 inside it.
+        The object lies inside that box, so off the grid this bounds the object's distance
+        from below."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        lower = np.asarray(self.origin, dtype=np.float64)
+        upper = lower + (np.array(self.values.shape) - 1) * self.spacing
+        return np.linalg.norm(np.maximum(0.0, np.maximum(lower - points, points - upper)), axis=1)
+
     def _interpolate(self, points: np.ndarray) -> np.ndarray:
         """(N, 4) trilinear distance and gradient at points inside the grid.
 

@@ -1139,10 +1139,17 @@ class PenetrationTask(_ResidualTask):
         # A geom whose bounding sphere is clear of the object (centre SDF > radius + margin)
         # has no sample within the margin: skip its samples (the SDF is 1-Lipschitz).
         centres = data.geom_xpos[hand.geom_ids]
+        reach = hand.bound_radius + self.margin + 0.002
         candidate = object_near(sdf, centres)
         centre_dist, _ = object_query(sdf, centres[candidate], self.exact_sdf, in_grid=True)
         close = np.zeros(len(centres), dtype=bool)
-        close[np.flatnonzero(candidate)] = centre_dist < hand.bound_radius[candidate] + self.margin + 0.002
+        close[np.flatnonzero(candidate)] = centre_dist < reach[candidate]
+        # A large part (a palm) reaches the object from a centre off the grid; the grid's
+        # box holds the object, so the centre's distance to it bounds its SDF from below.
+        box_distance = getattr(sdf, "grid_box_distance", None)
+        if box_distance is not None and not candidate.all():
+            off = np.flatnonzero(~candidate)
+            close[off] = box_distance(centres[off]) < reach[off]
         samples_idx = np.flatnonzero(close[hand.sample_geom])
         samples = hand.sample_world(data, samples_idx)
         keep = object_near(sdf, samples)

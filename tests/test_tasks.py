@@ -655,6 +655,40 @@ def test_capsule_probes_measure_a_fingertip_pressed_into_a_flat_face():
     assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
 
 
+@pytest.mark.parametrize("compiled", [True, False] if kernels.AVAILABLE else [False])
+def test_a_palm_centred_off_the_grid_still_measures_its_corner_in_the_object(compiled, monkeypatch):
+    """human20's palm box (7 cm bounding radius) with one corner 1.5 mm inside a 1 cm ball
+    whose grid reaches 1 cm past it: the palm's centre lies off the grid, yet the corner's
+    depth counts, as the deepest of all the palm's samples; before, a part centred off the
+    grid was taken for far from the object and its samples went unasked."""
+    import trimesh
+
+    from pipeline.sdf import ObjectSDF
+
+    hand = load_hand("human20")
+    palm = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_GEOM, "palm_collision")
+    params = OptimizeParams()
+    geometry = HandGeometry.build(hand.model, np.array([palm]), hand.thumb_site_id, {}, params)
+    kinematics = Kinematics(hand.model, np.concatenate(
+        [geometry.geom_body, [hand.model.site_bodyid[hand.thumb_site_id]]]))
+    configuration = mink.Configuration(hand.model)
+    configuration.update(hand.model.qpos0)
+    data = configuration.data
+    rotation = data.geom_xmat[palm].reshape(3, 3)
+    corner = data.geom_xpos[palm] + rotation @ hand.model.geom_size[palm]
+    outward = rotation @ (hand.model.geom_size[palm] / np.linalg.norm(hand.model.geom_size[palm]))
+    radius, depth = 0.01, 0.0015
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    ball.apply_translation(corner + (radius - depth) * outward)
+    sdf = ObjectSDF.build(ball, resolution=32, padding_m=0.01)
+    assert not sdf.in_grid(data.geom_xpos[palm][None])[0]
+    deepest = -float(sdf.signed_distance(geometry.sample_world(data)).min())  # every sample asked
+    assert deepest > 0.001
+    monkeypatch.setattr(kernels, "AVAILABLE", compiled)
+    task = PenetrationTask(geometry, kinematics, sdf, params)
+    assert task.state(configuration)["depth"] == pytest.approx(deepest, abs=1e-9)
+
+
 def test_axis_probes_near_the_object_are_exact_and_the_rest_close_to_it(grid_sphere):
     """With a prepared object's grid SDF, the probes whose balls lie within the grid's exact
     band (or inside the object) carry the exact mesh distance less the radius, so depth and
