@@ -443,12 +443,13 @@ def main() -> None:
             seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
             full_rates[intent, bool(label)] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
-            dense = dense_penetration_mm(hand, obj, grasp_qpos(hand, full))  # untimed: a check
+            full_qpos = grasp_qpos(hand, full)
+            dense = dense_penetration_mm(hand, obj, full_qpos)  # untimed: a check
             if label:
                 recheck = "-"
             else:
                 deep = np.flatnonzero(dense > RECHECK_FROM_MM)
-                finer = dense_penetration_mm(hand, obj, grasp_qpos(hand, full)[deep],
+                finer = dense_penetration_mm(hand, obj, full_qpos[deep],
                                              samples_per_cm2=RECHECK_SAMPLES_PER_CM2) if deep.size else np.zeros(0)
                 recheck = f"{deep.size} / {finer.max(initial=0.0):.2f} / {np.count_nonzero(finer > 2.0)}"
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
