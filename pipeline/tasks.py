@@ -299,8 +299,8 @@ def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float,
         geom_type: a MuJoCo primitive type.
         size: the geom's size vector (MuJoCo meaning per type), metres.
         per_cm2: samples per square centimetre (at least 4 per geom).
-        edge_spacing_m: a box's 12 edges also get samples at most this far apart, metres
-            (0: only the face grids' own, at the faces' spacing).
+        edge_spacing_m: a box's 12 edges and a cylinder's two rims also get samples at most
+            this far apart, metres (0: only the face grids' own, at the faces' spacing).
 
     Returns:
         (S, 3) local surface points, metres.
@@ -355,7 +355,14 @@ def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float,
         theta = np.arange(disc_count) * np.pi * (3 - np.sqrt(5))
         disc = np.stack([radius * np.cos(theta), radius * np.sin(theta)], axis=1)
         caps = [np.column_stack([disc, np.full(disc_count, s * h)]) for s in (-1.0, 1.0)]
-        return np.concatenate([side, *caps])
+        rims = []
+        if edge_spacing_m > 0.0:
+            # A cylinder's two rims are its edges, sampled like a box's.
+            count = int(np.ceil(2 * np.pi * r / edge_spacing_m))
+            rim_angle = 2 * np.pi * np.arange(count) / count
+            rims = [np.column_stack([r * np.cos(rim_angle), r * np.sin(rim_angle), np.full(count, s * h)])
+                    for s in (-1.0, 1.0)]
+        return np.concatenate([side, *caps, *rims])
     raise ValueError(f"not a primitive geom type: {geom_type}")
 
 

@@ -655,6 +655,43 @@ def test_capsule_probes_measure_a_fingertip_pressed_into_a_flat_face():
     assert np.abs(task.compute_jacobian(configuration) - numeric).max() < 1e-6
 
 
+def test_cylinder_rim_samples_measure_a_palm_rim_pressed_into_a_tilted_plane():
+    """Barrett's palm cylinder with one point of its rim 1.5 mm into a plane at 45 deg to
+    its axis (only a corner of the cylinder inside): with the rims sampled every
+    ``hand_edge_spacing_m`` the depth is that to within 0.01 mm wherever around the rim the
+    plane presses; the face samples alone, ~1.4 cm apart on the rim, miss 0.3 mm or more of it
+    at the worst place. Before, a cylinder's rims had only those (the wine glass sank 2.43 mm
+    into the palm while the optimizer measured 1.00 mm)."""
+    hand = load_hand("barrett")
+    palm = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_GEOM, "palm_base")
+    assert hand.model.geom_type[palm] == mujoco.mjtGeom.mjGEOM_CYLINDER
+    radius, half = (float(v) for v in hand.model.geom_size[palm, :2])
+    configuration = mink.Configuration(hand.model)
+    configuration.update(hand.model.qpos0)
+    centre = configuration.data.geom_xpos[palm].copy()
+    rotation = configuration.data.geom_xmat[palm].reshape(3, 3)
+    depth = 0.0015
+    params = OptimizeParams()
+    assert params.hand_edge_spacing_m > 0.0
+
+    def measured(edge_spacing_m: float, angle: float) -> float:
+        geometry = HandGeometry.build(hand.model, np.array([palm]), hand.thumb_site_id, {},
+                                      dataclasses.replace(params, hand_edge_spacing_m=edge_spacing_m))
+        kinematics = Kinematics(hand.model, np.concatenate(
+            [geometry.geom_body, [hand.model.site_bodyid[hand.thumb_site_id]]]))
+        radial = np.cos(angle) * rotation[:, 0] + np.sin(angle) * rotation[:, 1]
+        rim_point = centre + half * rotation[:, 2] + radius * radial
+        normal = -(rotation[:, 2] + radial) / np.sqrt(2.0)  # out of the object, into the palm
+        task = PenetrationTask(geometry, kinematics, PlaneSDF(rim_point + depth * normal, normal), params)
+        return 1e3 * task.state(configuration)["depth"]
+
+    angles = np.linspace(0.0, 2 * np.pi, 48, endpoint=False)
+    faces_only = np.array([measured(0.0, a) for a in angles])
+    with_rims = np.array([measured(params.hand_edge_spacing_m, a) for a in angles])
+    assert faces_only.min() < 1e3 * depth - 0.3
+    assert np.abs(with_rims - 1e3 * depth).max() < 0.01
+
+
 @pytest.mark.parametrize("compiled", [True, False] if kernels.AVAILABLE else [False])
 def test_a_palm_centred_off_the_grid_still_measures_its_corner_in_the_object(compiled, monkeypatch):
     """human20's palm box (7 cm bounding radius) with one corner 1.5 mm inside a 1 cm ball

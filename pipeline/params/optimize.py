@@ -69,8 +69,8 @@ class OptimizeParams:
     fingertips sinking in between them by up to 1.6 mm (human20's distal capsules on the
     mug: the optimizer's depth 1.3 mm, the dense measure's 2.9). This project's choice."""
     hand_edge_spacing_m: float = 0.002
-    """The edges of the hand's box geoms also get samples at most this far apart, metres
-    (0: only the face grids' own). An edge pressed into the object sinks deepest, and the
+    """The edges of the hand's box geoms and the rims of its cylinders also get samples at
+    most this far apart, metres (0: only the face grids' own). An edge pressed into the object sinks deepest, and the
     object's surface beside it lies only part of that depth inside the box, so the guard
     points below cannot see it. Where an edge crosses a rim the depth peaks between two
     samples and falls off linearly on both sides, so the samples miss up to half their
