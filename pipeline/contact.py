@@ -107,12 +107,12 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.nda
 
 
 def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_deg: float,
-                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                         seed: int = 0, edge_spacing_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points covering the object surface about ``spacing_m`` apart, its sharp edges first.
 
     Points that watch the surface for hand parts sinking into it: points along every edge
     whose faces meet at more than ``sharp_angle_deg`` (a rim, a corner: where a convex
-    object first presses into a part), at most ``spacing_m`` apart, then a dense random
+    object first presses into a part), at most ``edge_spacing_m`` apart, then a dense random
     sample thinned to its first point in every cubic cell of edge ``spacing_m`` that holds
     no edge point. On the bundled mug at 3 mm: 7.3 k points, every surface
     point within 3.7 mm of one (p99 2.6 mm). Deterministic for a mesh and ``seed``.
@@ -122,6 +122,8 @@ def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_de
         spacing_m: cell edge of the thinning, metres (> 0).
         sharp_angle_deg: dihedral angle above which an edge is sampled, degrees.
         seed: seed of the random sample.
+        edge_spacing_m: largest gap between the points along a sharp edge, metres
+            (default ``spacing_m``).
 
     Returns:
         points (P, 3) and their unit normals (P, 3) (an edge point: the mean of its two
@@ -131,7 +133,8 @@ def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_de
     sharp = np.asarray(mesh.face_adjacency_angles) > np.radians(sharp_angle_deg)
     edges = np.asarray(mesh.face_adjacency_edges)[sharp]
     ends = np.asarray(mesh.vertices)[edges]
-    steps = np.maximum(1, np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / spacing_m)).astype(int)
+    edge_spacing_m = spacing_m if edge_spacing_m is None else edge_spacing_m
+    steps = np.maximum(1, np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / edge_spacing_m)).astype(int)
     along = np.concatenate([np.arange(n + 1) / n for n in steps]) if len(steps) else np.zeros(0)
     start = np.repeat(ends[:, 0], steps + 1, axis=0)
     edge_points = start + along[:, None] * (np.repeat(ends[:, 1], steps + 1, axis=0) - start)

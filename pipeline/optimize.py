@@ -562,7 +562,8 @@ def guard_points(object_sdf: Any, params: OptimizeParams) -> ContactPoints | Non
     mesh = getattr(object_sdf, "mesh", None)
     if mesh is None or params.guard_spacing_m <= 0.0:
         return None
-    points, normals = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg)
+    points, normals = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg,
+                                           edge_spacing_m=params.guard_edge_spacing_m)
     return ContactPoints(points, normals, np.zeros(len(points), dtype=bool))
 
 

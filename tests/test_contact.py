@@ -79,12 +79,13 @@ def test_points_are_on_the_surface_with_outward_normals_and_seeded(tmp_path, box
     assert top_bottom == pytest.approx(area, abs=0.04)
 
 
-def test_guard_points_cover_the_surface_and_its_sharp_edges(box_obj):
+@pytest.mark.parametrize("edge_spacing", [None, 0.002])
+def test_guard_points_cover_the_surface_and_its_sharp_edges(box_obj, edge_spacing):
     """Every surface point lies within the cell diagonal of a guard point, each of the box's
-    12 edges carries points at most the spacing apart, and the points sit on the surface
-    with outward normals, the same for the same seed."""
+    12 edges carries points at most the edge spacing apart (the cell's by default), and the
+    points sit on the surface with outward normals, the same for the same seed."""
     spacing = 0.004
-    points, normals = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0)
+    points, normals = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0, edge_spacing_m=edge_spacing)
     assert np.abs(box_obj.sdf.signed_distance(points)).max() < 1e-6
     assert np.all(box_obj.sdf.signed_distance(points + 1e-3 * normals) > 0)
     probe, _ = sample_surface(box_obj.mesh, 20000, seed=7)
@@ -97,8 +98,8 @@ def test_guard_points_cover_the_surface_and_its_sharp_edges(box_obj):
             others = [a for a in range(3) if a != axis]
             edge = points[on_edge & np.all(np.isclose(points[:, others], np.multiply(signs, half[others])), axis=1)]
             along = np.sort(np.concatenate([edge[:, axis], [-half[axis], half[axis]]]))
-            assert np.diff(along).max() <= spacing + 1e-9, (axis, signs)
-    again, _ = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0)
+            assert np.diff(along).max() <= (edge_spacing or spacing) + 1e-9, (axis, signs)
+    again, _ = surface_guard_points(box_obj.mesh, spacing, sharp_angle_deg=20.0, edge_spacing_m=edge_spacing)
     assert np.array_equal(points, again)
     # A smooth surface (no edge above the angle) gets the thinned random sample alone.
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.03)

@@ -358,3 +358,54 @@ def test_dense_penetration_is_mujocos_contact_depth_on_a_convex_object(tmp_path)
         # every point's depth where a part overhangs the object's edge: never below it by
         # much, and equal to 0.2 mm on at least 80 % of the poses.
         assert np.all(gap <= 0.2) and np.mean(np.abs(gap) <= 0.2) >= 0.8, (dense, mujoco_mm)
+
+
+def test_an_object_edge_through_the_palm_is_measured_between_its_guard_points():
+    """A 1 mm plate whose long edge cuts a corner off Allegro's palm box: the edge's depth in
+    the box rises and falls along it (slope 1/sqrt 2), peaking at 2.3 mm 2 mm from the
+    nearest 4 mm guard point. With the guard points along sharp edges every
+    ``guard_edge_spacing_m`` (2 mm) the optimizer's penetration measure is within 0.71 mm
+    (half the spacing times the slope) of the true depth; at 4 mm, the spacing of the
+    guard points elsewhere, it read 0.89 mm, as it did on the knife's spine in the palm
+    (2.30 mm deep, benchmarks/bench_optimize_sweep.py)."""
+    import dataclasses
+
+    import mujoco
+    import trimesh
+
+    from pipeline.geometry import nearest_part
+    from pipeline.sdf import ObjectSDF
+
+    hand = load_hand("allegro")
+    model = hand.model
+    palm = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "palm_collision")
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    mujoco.mj_kinematics(model, data)
+    rotation, centre = data.geom_xmat[palm].reshape(3, 3), data.geom_xpos[palm]
+    a, b, _ = model.geom_size[palm]
+    peak_depth, length, height, thickness = 0.0023, 0.08, 0.03, 0.001
+    along = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)  # the edge, across the box's x-y corner
+    away = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)  # the plate's side, out of the box
+    peak = np.array([a - peak_depth, b - peak_depth, 0.0])
+    middle = peak + 0.002 * along  # 80 mm edges: the 4 mm points lie 2 mm either side of the peak
+    plate = trimesh.creation.box((length, height, thickness))
+    local, world = np.eye(4), np.eye(4)
+    local[:3, :3], local[:3, 3] = np.column_stack([along, away, [0.0, 0.0, 1.0]]), middle + 0.5 * height * away
+    world[:3, :3], world[:3, 3] = rotation, centre
+    plate.apply_transform(world @ local)
+    sdf = ObjectSDF.build(plate, resolution=64, padding_m=0.05)
+    edge = np.linspace(-0.5 * length, 0.5 * length, 4001)[:, None] * along + middle
+    true_mm = max(-1e3 * nearest_part(model, data, np.array([palm]), (edge + [0.0, 0.0, z]) @ rotation.T + centre)[0].min()
+                  for z in (-0.5 * thickness, 0.5 * thickness))
+    assert true_mm == pytest.approx(1e3 * peak_depth, abs=1e-6)
+    contact = ContactPoints(np.array([[0.3, 0.3, 0.3]]), np.array([[0.0, 0.0, 1.0]]), np.array([True]))
+
+    def measured_mm(params: OptimizeParams) -> float:
+        optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), contact, sdf, params)
+        optimizer.configuration.update(model.qpos0)
+        return optimizer.penetration_mm()
+
+    params = OptimizeParams()
+    assert true_mm - measured_mm(params) <= 1e3 * params.guard_edge_spacing_m / 2 / np.sqrt(2) + 1e-6
+    assert true_mm - measured_mm(dataclasses.replace(params, guard_edge_spacing_m=params.guard_spacing_m)) > 1.0

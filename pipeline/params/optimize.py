@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.errors import UnknownNameError
+from pipeline.errors import InputError, UnknownNameError
 
 RESTART_CHOICES = ("residual", "labels", "band")
 """The values of ``OptimizeParams.restart_choice``."""
@@ -95,7 +95,15 @@ class OptimizeParams:
     samples' margin, the guard took ~1.45x the time for the same grasps."""
     guard_sharp_angle_deg: float = 20.0
     """Object edges whose faces meet at more than this angle get guard points along them
-    (every ``guard_spacing_m``), degrees: where a rim or a corner presses into a part."""
+    (every ``guard_edge_spacing_m``), degrees: where a rim or a corner presses into a part."""
+    guard_edge_spacing_m: float = 0.002
+    """Largest gap between the guard points along a sharp edge, metres. Where an edge of
+    the object crosses the inside of a part (the knife's spine through a palm box), its
+    depth in the part peaks between two edge points and falls off on both sides, as a box
+    edge's does in the object (``hand_edge_spacing_m``). This project's choice, measured
+    on every bundled object's D (every 8th grasp, benchmarks/bench_optimize_sweep.py): at
+    4 mm, a point of the knife's spine sank 2.30 mm into Allegro's palm between two edge
+    points that saw 1.02 mm."""
     penetration_limit: bool = True
     """Also bound hand-object penetration as hard QP inequalities (tasks.PenetrationLimit);
     the lambda_i penalty alone lets attraction pull parts a few mm into the object."""
@@ -210,3 +218,7 @@ class OptimizeParams:
         if self.restart_choice not in RESTART_CHOICES:
             raise UnknownNameError("restart choice", self.restart_choice, RESTART_CHOICES,
                                    where="[optimize] restart_choice")
+        if self.guard_spacing_m > 0.0 and not self.guard_edge_spacing_m > 0.0:
+            raise InputError(f"[optimize] guard_edge_spacing_m must be a positive distance in metres while "
+                             f"guard_spacing_m > 0, got {self.guard_edge_spacing_m!r}: e.g. 0.002, or "
+                             f"guard_spacing_m = 0 to switch the guard points off")
