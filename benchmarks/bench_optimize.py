@@ -157,6 +157,22 @@ def process_start(payload: Path, numba_cache: Path | None) -> list[float]:
     return [float(x) for x in out.split()[-3:]]
 
 
+def recheck_deepest(hand, obj, qpos: np.ndarray, dense_mm: np.ndarray) -> np.ndarray:
+    """The grasps of ``qpos`` (M, nq) whose dense depth ``dense_mm`` (M,) exceeds
+    ``RECHECK_FROM_MM``, measured again at ``RECHECK_SAMPLES_PER_CM2``: (K,) mm."""
+    from pipeline.optimize import dense_penetration_mm
+
+    deep = np.flatnonzero(dense_mm > RECHECK_FROM_MM)
+    if deep.size == 0:
+        return np.zeros(0)
+    return dense_penetration_mm(hand, obj, qpos[deep], samples_per_cm2=RECHECK_SAMPLES_PER_CM2)
+
+
+def recheck_cell(finer_mm: np.ndarray) -> str:
+    """'grasps / max mm / deeper than 2 mm' of a :func:`recheck_deepest` answer."""
+    return f"{finer_mm.size} / {finer_mm.max(initial=0.0):.2f} / {np.count_nonzero(finer_mm > 2.0)}"
+
+
 def hand_quality_row(label: str, result, seconds: float, dense_mm: np.ndarray) -> list:
     """A row of the per-hand table: L_grasp against the start's, L, iterations, rate, depth."""
     scores = result.scores
@@ -445,13 +461,7 @@ def main() -> None:
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             full_qpos = grasp_qpos(hand, full)
             dense = dense_penetration_mm(hand, obj, full_qpos)  # untimed: a check
-            if label:
-                recheck = "-"
-            else:
-                deep = np.flatnonzero(dense > RECHECK_FROM_MM)
-                finer = dense_penetration_mm(hand, obj, full_qpos[deep],
-                                             samples_per_cm2=RECHECK_SAMPLES_PER_CM2) if deep.size else np.zeros(0)
-                recheck = f"{deep.size} / {finer.max(initial=0.0):.2f} / {np.count_nonzero(finer > 2.0)}"
+            recheck = "-" if label else recheck_cell(recheck_deepest(hand, obj, full_qpos, dense))
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),

@@ -3,7 +3,7 @@
 Each benchmark writes reports/benchmarks/<name>.md; a full run (no name filter) also writes
 reports/benchmarks/index.md: every benchmark with its status and wall time, so a report can
 be told apart from one left over by an earlier, partial run. A full run also runs the sweeps
-over every bundled object (``SWEEPS``, about 40 min together); ``--quick`` leaves them out.
+over every bundled object (``SWEEPS``, about 70 min together); ``--quick`` leaves them out.
 
 Usage: python -m benchmarks.run_all [--quick] [NAME_FILTER ...]
 """
@@ -16,15 +16,19 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-# Runs of a benchmark with arguments, after its plain run: (module, arguments, report).
-SWEEPS = [("bench_sample", ["--sweep"], "sample_sweep"), ("bench_batch", ["--sweep"], "batch_sweep")]
+# Runs of a benchmark with arguments, after its plain run, and sweep-only modules (no
+# arguments; they have no plain run): (module, arguments, report).
+SWEEPS = [("bench_sample", ["--sweep"], "sample_sweep"), ("bench_batch", ["--sweep"], "batch_sweep"),
+          ("bench_optimize_sweep", [], "optimize_sweep")]
+SWEEP_ONLY = {module for module, extra, _ in SWEEPS if not extra}
 
 
 def main() -> int:
     arguments = sys.argv[1:]
     quick = "--quick" in arguments
     filters = [a for a in arguments if a != "--quick"]
-    runs = [(p.stem, [], p.stem.removeprefix("bench_")) for p in sorted(HERE.glob("bench_*.py"))]
+    runs = [(p.stem, [], p.stem.removeprefix("bench_")) for p in sorted(HERE.glob("bench_*.py"))
+            if p.stem not in SWEEP_ONLY]
     if not quick:
         runs += SWEEPS
     if filters:

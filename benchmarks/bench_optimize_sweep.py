@@ -1,0 +1,136 @@
+"""Optimize on every bundled object: the 2 mm penetration bound and the L_grasp decrease.
+
+``bench_optimize`` measures both goals on one object, the mug, at full size. This sweep
+asks whether they hold on every bundled object (thin walls, a blade, a phone's sharp
+edges), for every bundled hand and, where ``../shared/data`` is present, for MuJoCo
+Menagerie's Allegro hand through its card (``tests/fixtures/menagerie_allegro``): parts
+nobody here wrote. Per object x hand x intent: the sampler's default D, every
+``EVERY``-th grasp optimized by the stage's ``optimize_grasps`` with its defaults on 2
+workers, then measured by ``optimize.dense_penetration_mm`` (25 samples per cm^2 on both
+surfaces) and the grasps deeper than 1.4 mm there again at 100 per cm^2
+(``bench_optimize.recheck_deepest``).
+
+Writes reports/benchmarks/optimize_sweep.md (about 30 min on 2 cores; a sweep of
+``make bench``, left out of ``make bench-quick``).
+
+Run: ``.venv/bin/python -m benchmarks.bench_optimize_sweep [--every N] [--objects a,b] [--hands a,b]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("CONTACTGRASP_NO_PROGRESS", "1")
+
+import numpy as np  # noqa: E402
+
+from benchmarks.bench_optimize import ROOT, recheck_cell, recheck_deepest  # noqa: E402
+from benchmarks.bench_sample import prepare  # noqa: E402
+from benchmarks.common import markdown_table, write_report  # noqa: E402
+
+EVERY = 8
+"""Every EVERY-th grasp of each D is optimized (about 270 of ~2150)."""
+INTENTS = ("use", "handoff")
+MENAGERIE_CARD = ROOT / "tests" / "fixtures" / "menagerie_allegro" / "card.toml"
+SHARED_HAND_XML = ROOT.parent / "shared" / "data" / "menagerie_wonik_allegro" / "right_hand.xml"
+
+
+def hand_specs(names: list[str] | None) -> list[tuple[str, str | Path]]:
+    """(label, load_hand argument) of the bundled hands and, with the shared data present,
+    Menagerie's Allegro; ``names`` keeps only those labels."""
+    from pipeline.hands import bundled_hands
+
+    hands: list[tuple[str, str | Path]] = [(name, name) for name in bundled_hands()]
+    if SHARED_HAND_XML.exists():
+        hands.append(("menagerie_allegro", MENAGERIE_CARD))
+    return [h for h in hands if names is None or h[0] in names]
+
+
+def main() -> None:
+    from pipeline.contact import build_contact_map
+    from pipeline.hands import load_hand
+    from pipeline.objects import bundled_objects
+    from pipeline.optimize import dense_penetration_mm, grasp_qpos, optimize_grasps
+    from pipeline.params import ContactParams, OptimizeParams, SampleParams
+    from pipeline.sample import release_workers, sample_grasps
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--every", type=int, default=EVERY, help="optimize every N-th grasp of each D")
+    parser.add_argument("--objects", help="comma-separated bundled objects (default: all)")
+    parser.add_argument("--hands", help="comma-separated hands (default: all, Menagerie's Allegro included)")
+    args = parser.parse_args()
+    objects = args.objects.split(",") if args.objects else bundled_objects()
+    hands = hand_specs(args.hands.split(",") if args.hands else None)
+    params = OptimizeParams()
+    started, load_start = time.perf_counter(), os.getloadavg()
+    rows, totals = [], {"grasps": 0, "deep": 0, "finer_deep": 0, "max": 0.0, "least_decrease": 1.0}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name in objects:
+            obj = prepare(name, tmp / "objects")
+            maps = {intent: build_contact_map(obj, intent, tmp / name / f"contact_{intent}", ContactParams(), seed=0,
+                                              spec=ROOT / "objects" / name / f"{intent}.json")
+                    for intent in INTENTS}
+            for label, card in hands:
+                hand = load_hand(card)
+                full_D = sample_grasps(obj, hand, tmp / name / label / "sample", SampleParams(), seed=0, workers=2)
+                release_workers()
+                D = full_D.subset(np.arange(0, len(full_D), args.every))
+                for intent in INTENTS:
+                    start = time.perf_counter()
+                    result = optimize_grasps(obj, maps[intent], D, hand, tmp / name / label / intent, params,
+                                             seed=0, workers=2)
+                    seconds = time.perf_counter() - start
+                    qpos = grasp_qpos(hand, result)
+                    dense = dense_penetration_mm(hand, obj, qpos)
+                    finer = recheck_deepest(hand, obj, qpos, dense)
+                    scores = result.scores
+                    decreased = float(np.mean(scores["l_grasp"] < scores["l_grasp_initial"]))
+                    rows.append([name, label, intent, f"{len(D)} of {len(full_D)}", seconds, len(D) / seconds,
+                                 f"{100 * decreased:.1f} %", float(np.median(scores["residual"])),
+                                 float(np.mean(scores["iterations"])), float(scores["penetration_mm"].max()),
+                                 f"{np.median(dense):.2f} / {dense.max():.2f}", int(np.count_nonzero(dense > 2.0)),
+                                 recheck_cell(finer)])
+                    totals["grasps"] += len(D)
+                    totals["deep"] += int(np.count_nonzero(dense > 2.0))
+                    totals["finer_deep"] += int(np.count_nonzero(finer > 2.0))
+                    totals["max"] = max(totals["max"], float(dense.max()), float(finer.max(initial=0.0)))
+                    totals["least_decrease"] = min(totals["least_decrease"], decreased)
+                    print(rows[-1], flush=True)
+    end_load = os.getloadavg()
+    header = ["object", "hand", "intent", "grasps (of D)", "seconds", "grasps/s", "L_grasp decreased", "median L",
+              "mean iterations", "max penetration mm (optimizer)", "dense depth mm: median / max",
+              "dense depth > 2 mm", "1 mm recheck of those > 1.4 mm: grasps / max mm / > 2 mm"]
+    hand_note = ("Menagerie's Allegro (its card in tests/fixtures/menagerie_allegro) is included."
+                 if any(label == "menagerie_allegro" for label, _ in hands)
+                 else "Menagerie's Allegro is left out: ../shared/data is not beside the project.")
+    body = f"""
+Load average (1/5/15 min) at the start: {load_start[0]:.1f} / {load_start[1]:.1f} / {load_start[2]:.1f}, at the
+end: {end_load[0]:.1f} / {end_load[1]:.1f} / {end_load[2]:.1f} on {os.cpu_count()} cores. Total
+{(time.perf_counter() - started) / 60:.1f} min.
+
+Every bundled object x hand x intent: the sampler's default D, every {args.every}th grasp
+optimized by the stage's `optimize_grasps` (its defaults, 2 workers). {hand_note}
+*Max penetration (optimizer)* is the optimizer's own measure, which it holds to 2 mm;
+*dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, every mesh
+edge included (`pipeline.optimize.dense_penetration_mm`), and the grasps deeper than
+1.4 mm there again at 100 per cm^2 (1 mm apart: the 25-per-cm^2 measure's box edges, cylinder
+rims and object edges lie where the optimizer's own samples do). The rates are of a small
+D (start-up included) and only compare within this table; `optimize.md` measures the
+throughput goal at full size.
+
+- Grasps: {totals["grasps"]}; deeper than 2 mm on the dense measure: {totals["deep"]}, on the 1 mm
+  recheck: {totals["finer_deep"]}; deepest of either measure {totals["max"]:.2f} mm (goal: at most 2 mm).
+- L_grasp decreased on at least {100 * totals["least_decrease"]:.1f} % of every item's grasps (goal: >= 95 %).
+
+{markdown_table(header, rows)}
+"""
+    print(write_report("optimize_sweep", "Optimize: every bundled object and hand", body))
+
+
+if __name__ == "__main__":
+    main()
