@@ -80,6 +80,11 @@ def main() -> None:
                 full_D = sample_grasps(obj, hand, tmp / name / label / "sample", SampleParams(), seed=0, workers=2)
                 release_workers()
                 D = full_D.subset(np.arange(0, len(full_D), args.every))
+                if not rows:
+                    # Untimed: a fresh clone compiles the numba kernels on its first grasp
+                    # (about a minute), which the first row would otherwise count.
+                    optimize_grasps(obj, maps[INTENTS[0]], D.subset(np.arange(1)), hand, tmp / "warm_up", params,
+                                    seed=0, workers=1)
                 for intent in INTENTS:
                     start = time.perf_counter()
                     result = optimize_grasps(obj, maps[intent], D, hand, tmp / name / label / intent, params,
