@@ -107,7 +107,8 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.nda
 
 
 def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_deg: float,
-                         seed: int = 0, edge_spacing_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         seed: int = 0, edge_spacing_m: float | None = None,
+                         crease_radius_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Points covering the object surface about ``spacing_m`` apart, its sharp edges first.
 
     Points that watch the surface for hand parts sinking into it: points along every edge
@@ -124,13 +125,31 @@ def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_de
         seed: seed of the random sample.
         edge_spacing_m: largest gap between the points along a sharp edge, metres
             (default ``spacing_m``).
+        crease_radius_m: an edge below the angle is sampled too where the surface bends
+            across it more tightly than this radius, metres: its dihedral angle times the
+            radius exceeds the distance across it between its two faces' centres (a
+            rounded corner cut into facets that each turn less than the angle), faces
+            narrower than a quarter of the radius counted that wide. 0: the angle alone.
 
     Returns:
         points (P, 3) and their unit normals (P, 3) (an edge point: the mean of its two
         faces' normals).
     """
     surface, surface_normals = sample_surface(mesh, max(1, int(np.ceil(6.0 * mesh.area / spacing_m**2))), seed)
-    sharp = np.asarray(mesh.face_adjacency_angles) > np.radians(sharp_angle_deg)
+    angles = np.asarray(mesh.face_adjacency_angles)
+    sharp = angles > np.radians(sharp_angle_deg)
+    if crease_radius_m > 0.0:
+        # The faces' width across the edge: their centres' distance, less its part along
+        # the edge (long thin faces along a crease have centres far apart along it).
+        centres = np.asarray(mesh.triangles_center)[np.asarray(mesh.face_adjacency)]
+        apart = centres[:, 0] - centres[:, 1]
+        ends = np.asarray(mesh.vertices)[np.asarray(mesh.face_adjacency_edges)]
+        direction = ends[:, 1] - ends[:, 0]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        across = np.linalg.norm(apart - np.einsum("ij,ij->i", apart, direction)[:, None] * direction, axis=1)
+        # Slivers (faces a fraction of a millimetre wide) zig-zag by a few degrees on smooth
+        # scans: a face counts at least a quarter of the crease radius wide.
+        sharp |= angles * crease_radius_m > np.maximum(across, 0.25 * crease_radius_m)
     edges = np.asarray(mesh.face_adjacency_edges)[sharp]
     ends = np.asarray(mesh.vertices)[edges]
     edge_spacing_m = spacing_m if edge_spacing_m is None else edge_spacing_m

@@ -563,7 +563,8 @@ def guard_points(object_sdf: Any, params: OptimizeParams) -> ContactPoints | Non
     if mesh is None or params.guard_spacing_m <= 0.0:
         return None
     points, normals = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg,
-                                           edge_spacing_m=params.guard_edge_spacing_m)
+                                           edge_spacing_m=params.guard_edge_spacing_m,
+                                           crease_radius_m=params.guard_crease_radius_m)
     return ContactPoints(points, normals, np.zeros(len(points), dtype=bool))
 
 

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
+from shared_data import CONTACTDB_MESHES
 
 from pipeline.contact import (
     ContactMap, build_contact_map, contactdb_sigmoid, read_contactdb_ply, read_spec, sample_surface,
     spec_values, surface_guard_points)
 from pipeline.errors import ContactMapError, InputError, UnknownNameError
 from pipeline.objects import PreparedObject, bundled_mesh, bundled_objects, bundled_spec, prepare_object
-from pipeline.params import ContactParams, PrepareParams
+from pipeline.params import ContactParams, OptimizeParams, PrepareParams
 
 FAST = PrepareParams(coacd_max_parts=2, sdf_resolution=32)
 BOX = (0.08, 0.06, 0.04)
@@ -105,6 +106,41 @@ def test_guard_points_cover_the_surface_and_its_sharp_edges(box_obj, edge_spacin
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.03)
     smooth, _ = surface_guard_points(sphere, spacing, sharp_angle_deg=20.0)
     assert not np.isin(sphere.vertices, smooth).all(axis=1).any()
+
+
+def test_guard_points_follow_a_rounded_crease_cut_into_shallow_facets():
+    """A cylinder cut into 20 facets turns 18 deg at each side edge, below the 20 deg angle.
+    At a 3 mm radius, tighter than the crease radius (4 mm), every side edge carries points
+    the edge spacing apart, as a sharp edge does; at 30 mm, or with the crease radius 0,
+    none does (a side edge holds only its two rim corners)."""
+    spacing, edge_spacing, height = 0.004, 0.002, 0.04
+
+    def side_edge_counts(radius: float, crease_radius: float) -> np.ndarray:
+        mesh = trimesh.creation.cylinder(radius=radius, height=height, sections=20)
+        points, _ = surface_guard_points(mesh, spacing, sharp_angle_deg=20.0, edge_spacing_m=edge_spacing,
+                                         crease_radius_m=crease_radius)
+        corners = radius * np.stack([np.cos(np.arange(20) * np.pi / 10), np.sin(np.arange(20) * np.pi / 10)], axis=1)
+        on_line = np.linalg.norm(points[:, None, :2] - corners[None], axis=2) < 1e-9
+        return on_line.sum(axis=0)
+
+    assert np.all(side_edge_counts(0.003, 0.004) >= height / edge_spacing + 1)
+    assert np.all(side_edge_counts(0.03, 0.004) <= 2)
+    assert np.all(side_edge_counts(0.003, 0.0) <= 2)
+
+
+@pytest.mark.skipif(not CONTACTDB_MESHES.exists(), reason="../shared/data is not beside the project")
+def test_a_scanned_surface_of_slivers_gets_few_crease_points():
+    """ContactDB's light bulb is a scan of 14 k faces, many of them slivers ~0.15 mm wide
+    that zig-zag by 6-10 deg on its smooth glass: the crease radius must not take those for
+    creases (without the floor on the faces' width it quadrupled the guard points)."""
+    mesh = trimesh.load(CONTACTDB_MESHES / "light_bulb.stl", force="mesh")
+    params = OptimizeParams()
+    plain, _ = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg,
+                                    edge_spacing_m=params.guard_edge_spacing_m)
+    creased, _ = surface_guard_points(mesh, params.guard_spacing_m, params.guard_sharp_angle_deg,
+                                      edge_spacing_m=params.guard_edge_spacing_m,
+                                      crease_radius_m=params.guard_crease_radius_m)
+    assert len(plain) <= len(creased) <= 1.05 * len(plain)
 
 
 def test_save_load_round_trip(tmp_path, box_obj):

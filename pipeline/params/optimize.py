@@ -104,6 +104,15 @@ class OptimizeParams:
     on every bundled object's D (every 8th grasp, benchmarks/bench_optimize_sweep.py): at
     4 mm, a point of the knife's spine sank 2.30 mm into Allegro's palm between two edge
     points that saw 1.02 mm."""
+    guard_crease_radius_m: float = 0.004
+    """Edges below ``guard_sharp_angle_deg`` also get guard points along them where the
+    surface bends across them more tightly than this radius, metres (0: the angle alone):
+    a rounded corner cut into facets that each turn less than the angle presses into a part
+    like a sharp one, and the surface's own guard points, up to ~4 mm from its apex, sit
+    lower on the bend. This project's choice, measured like ``guard_edge_spacing_m``: the
+    cell phone's rounded corner (facets of 11-19 deg, 1.5 mm wide) sank 2.23 mm into
+    Menagerie Allegro's finger while its guard points saw 1.85 mm; from 4 mm they see it
+    all."""
     penetration_limit: bool = True
     """Also bound hand-object penetration as hard QP inequalities (tasks.PenetrationLimit);
     the lambda_i penalty alone lets attraction pull parts a few mm into the object."""
