@@ -1,7 +1,8 @@
 # make demo: set up everything, run the pipeline on the bundled objects, write reports/index.html
 # make test: set up everything, run the test suite
-# make bench: set up everything, run the benchmarks into reports/benchmarks/ (with the sweeps over
-#   every bundled object, ~55 min); make bench-quick: the same without the sweeps (~12 min)
+# make bench: set up everything, run the benchmarks into reports/benchmarks/ (with the three sweeps
+#   over every bundled object; reports/benchmarks/index.md lists each one's wall time);
+#   make bench-quick: the same without the sweeps
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python

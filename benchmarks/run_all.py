@@ -3,7 +3,7 @@
 Each benchmark writes reports/benchmarks/<name>.md; a full run (no name filter) also writes
 reports/benchmarks/index.md: every benchmark with its status and wall time, so a report can
 be told apart from one left over by an earlier, partial run. A full run also runs the sweeps
-over every bundled object (``SWEEPS``, about 70 min together); ``--quick`` leaves them out.
+over every bundled object (``SWEEPS``); ``--quick`` leaves them out.
 
 Usage: python -m benchmarks.run_all [--quick] [NAME_FILTER ...]
 """
