@@ -366,8 +366,8 @@ def test_an_object_edge_through_the_palm_is_measured_between_its_guard_points():
     nearest 4 mm guard point. With the guard points along sharp edges every
     ``guard_edge_spacing_m`` (2 mm) the optimizer's penetration measure is within 0.71 mm
     (half the spacing times the slope) of the true depth; at 4 mm, the spacing of the
-    guard points elsewhere, it read 0.89 mm, as it did on the knife's spine in the palm
-    (2.30 mm deep, benchmarks/bench_optimize_sweep.py)."""
+    guard points elsewhere, it read 0.89 mm, as it did on a long edge of the knife's blade
+    in the palm (2.30 mm deep, benchmarks/bench_optimize_sweep.py)."""
     import dataclasses
 
     import mujoco

@@ -70,11 +70,11 @@ class OptimizeParams:
     mug: the optimizer's depth 1.3 mm, the dense measure's 2.9). This project's choice."""
     hand_edge_spacing_m: float = 0.002
     """The edges of the hand's box geoms and the rims of its cylinders also get samples at
-    most this far apart, metres (0: only the face grids' own). An edge pressed into the object sinks deepest, and the
-    object's surface beside it lies only part of that depth inside the box, so the guard
-    points below cannot see it. Where an edge crosses a rim the depth peaks between two
-    samples and falls off linearly on both sides, so the samples miss up to half their
-    spacing of it. This project's choice, measured on the mug's full Allegro D (2152
+    most this far apart, metres (0: only the face grids' own). An edge pressed into the
+    object sinks deepest, and the object's surface beside it lies only part of that depth
+    inside the box, so the guard points below cannot see it. Where an edge crosses a rim
+    the depth peaks between two samples and falls off linearly on both sides, so the
+    samples miss up to half their spacing of it. This project's choice, measured on the mug's full Allegro D (2152
     grasps per intent, handoff / use, benchmarks/bench_optimize.py with a 1 mm recheck): at
     4 mm, 13 / 5 grasps sank deeper than 2 mm (up to 2.27 mm); at 2 mm none (at most
     1.98 mm), for 1.14x / 1.19x the time."""
@@ -98,11 +98,11 @@ class OptimizeParams:
     (every ``guard_edge_spacing_m``), degrees: where a rim or a corner presses into a part."""
     guard_edge_spacing_m: float = 0.002
     """Largest gap between the guard points along a sharp edge, metres. Where an edge of
-    the object crosses the inside of a part (the knife's spine through a palm box), its
+    the object crosses the inside of a part (the knife's blade through a palm box), its
     depth in the part peaks between two edge points and falls off on both sides, as a box
     edge's does in the object (``hand_edge_spacing_m``). This project's choice, measured
     on every bundled object's D (every 8th grasp, benchmarks/bench_optimize_sweep.py): at
-    4 mm, a point of the knife's spine sank 2.30 mm into Allegro's palm between two edge
+    4 mm, a long edge of the knife's blade sank 2.30 mm into Allegro's palm between two edge
     points that saw 1.02 mm."""
     guard_crease_radius_m: float = 0.004
     """Edges below ``guard_sharp_angle_deg`` also get guard points along them where the
@@ -111,8 +111,8 @@ class OptimizeParams:
     like a sharp one, and the surface's own guard points, up to ~4 mm from its apex, sit
     lower on the bend. This project's choice, measured like ``guard_edge_spacing_m``: the
     cell phone's rounded corner (facets of 11-19 deg, 1.5 mm wide) sank 2.23 mm into
-    Menagerie Allegro's finger while its guard points saw 1.85 mm; from 4 mm they see it
-    all."""
+    Menagerie Allegro's finger while its guard points saw 1.85 mm; with a 4 mm radius they
+    see all of it."""
     penetration_limit: bool = True
     """Also bound hand-object penetration as hard QP inequalities (tasks.PenetrationLimit);
     the lambda_i penalty alone lets attraction pull parts a few mm into the object."""
