@@ -10,7 +10,7 @@ workers, then measured by ``optimize.dense_penetration_mm`` (25 samples per cm^2
 surfaces) and the grasps deeper than 1.4 mm there again at 100 per cm^2
 (``bench_optimize.recheck_deepest``).
 
-Writes reports/benchmarks/optimize_sweep.md (about 30 min on 2 cores; a sweep of
+Writes reports/benchmarks/optimize_sweep.md (38 min on 2 cores at 699fa3d; a sweep of
 ``make bench``, left out of ``make bench-quick``).
 
 Run: ``.venv/bin/python -m benchmarks.bench_optimize_sweep [--every N] [--objects a,b] [--hands a,b]``

@@ -137,21 +137,20 @@ def surface_guard_points(mesh: trimesh.Trimesh, spacing_m: float, sharp_angle_de
     """
     surface, surface_normals = sample_surface(mesh, max(1, int(np.ceil(6.0 * mesh.area / spacing_m**2))), seed)
     angles = np.asarray(mesh.face_adjacency_angles)
+    all_ends = np.asarray(mesh.vertices)[np.asarray(mesh.face_adjacency_edges)]
     sharp = angles > np.radians(sharp_angle_deg)
     if crease_radius_m > 0.0:
         # The faces' width across the edge: their centres' distance, less its part along
         # the edge (long thin faces along a crease have centres far apart along it).
         centres = np.asarray(mesh.triangles_center)[np.asarray(mesh.face_adjacency)]
         apart = centres[:, 0] - centres[:, 1]
-        ends = np.asarray(mesh.vertices)[np.asarray(mesh.face_adjacency_edges)]
-        direction = ends[:, 1] - ends[:, 0]
+        direction = all_ends[:, 1] - all_ends[:, 0]
         direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
         across = np.linalg.norm(apart - np.einsum("ij,ij->i", apart, direction)[:, None] * direction, axis=1)
         # Slivers (faces a fraction of a millimetre wide) zig-zag by a few degrees on smooth
         # scans: a face counts at least a quarter of the crease radius wide.
         sharp |= angles * crease_radius_m > np.maximum(across, 0.25 * crease_radius_m)
-    edges = np.asarray(mesh.face_adjacency_edges)[sharp]
-    ends = np.asarray(mesh.vertices)[edges]
+    ends = all_ends[sharp]
     edge_spacing_m = spacing_m if edge_spacing_m is None else edge_spacing_m
     steps = np.maximum(1, np.ceil(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) / edge_spacing_m)).astype(int)
     along = np.concatenate([np.arange(n + 1) / n for n in steps]) if len(steps) else np.zeros(0)

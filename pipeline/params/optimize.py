@@ -74,10 +74,10 @@ class OptimizeParams:
     object sinks deepest, and the object's surface beside it lies only part of that depth
     inside the box, so the guard points below cannot see it. Where an edge crosses a rim
     the depth peaks between two samples and falls off linearly on both sides, so the
-    samples miss up to half their spacing of it. This project's choice, measured on the mug's full Allegro D (2152
-    grasps per intent, handoff / use, benchmarks/bench_optimize.py with a 1 mm recheck): at
-    4 mm, 13 / 5 grasps sank deeper than 2 mm (up to 2.27 mm); at 2 mm none (at most
-    1.98 mm), for 1.14x / 1.19x the time."""
+    samples miss up to half their spacing of it. This project's choice, measured on the
+    mug's full Allegro D (2152 grasps per intent, handoff / use, benchmarks/bench_optimize.py
+    with a 1 mm recheck): at 4 mm, 13 / 5 grasps sank deeper than 2 mm (up to 2.27 mm); at
+    2 mm none (at most 1.98 mm), for 1.14x / 1.19x the time."""
     guard_spacing_m: float = 0.004
     """Spacing of the object-surface points that guard hand-object penetration
     (``contact.surface_guard_points``), metres; 0 leaves the guard to the contact-map
