@@ -27,6 +27,11 @@ hand-object non-penetration (``tasks.PenetrationLimit``) and a trust region on t
   deeper than before is refused, so the loop used to refuse six steps in a row or take one
   tiny step and stop on the relative tolerance, in penetration. ``iterations`` counts the
   QP solves of both phases.
+- The stage proves every result within ``max_penetration_m`` on the whole of both surfaces
+  (``certify_penetration``, :class:`PenetrationCertificate`): the samples can miss where an
+  edge of the hand crosses an edge of the object between them. A descent whose result the
+  check cannot prove is run again from its start with every step proven before it is
+  accepted (:meth:`GraspOptimizer._certified`).
 - With ``restarts`` > 0 the grasp is also optimized from that many palm poses drawn
   around its start (seeded by the start itself), and the result of least L within the
   penetration bound is returned (or, with ``restart_choice = "labels"`` or ``"band"``,
@@ -106,6 +111,8 @@ class GraspResult:
         iterations: QP solves used (accepted and rejected steps).
         penetration_mm: deepest hand-object penetration at the end, millimetres.
         converged: True if it stopped on the tolerance, False on the iteration limit.
+        penetration_certified: True where :class:`PenetrationCertificate` proves the
+            result within the depth bound, False where it cannot, None without one.
     """
 
     qpos: np.ndarray
@@ -115,6 +122,63 @@ class GraspResult:
     iterations: int
     penetration_mm: float
     converged: bool
+    penetration_certified: bool | None = None
+
+
+class PenetrationCertificate:
+    """Proof that a grasp sinks into the object by at most a bound, everywhere on both
+    surfaces and not only at the optimizer's samples.
+
+    It is the sample stage's final check (:meth:`pipeline.sample.GraspSampler.penetration_check`):
+    the hand's geom surfaces are cut into cells and the object's surface into covers; a cell
+    of radius r whose sample lies d from the other surface is no deeper than r - d (signed
+    distances are 1-Lipschitz), and a cell this leaves possibly too deep is split and
+    measured again down to ``SampleParams.min_cell_radius_m`` (the object's covers down to
+    ``finest_object_spacing_m``). It errs only on the safe side, by up to its finest cells.
+    Pickled, it keeps the hand and the object's surface and rebuilds the check in the worker
+    that loads it.
+
+    Args:
+        hand: a ``pipeline.hands.Hand``.
+        obj: a ``pipeline.objects.PreparedObject`` (its ``mesh`` and ``sdf``).
+        max_penetration_m: the bound, metres.
+        finest_object_spacing_m: spacing of the finest object-surface cover, appended to the
+            sample stage's (``OptimizeParams.certificate_object_spacing_m``), metres.
+    """
+
+    def __init__(self, hand: Any, obj: Any, max_penetration_m: float, finest_object_spacing_m: float):
+        self.hand, self.obj, self.max_penetration_m = hand, obj, max_penetration_m
+        self.finest_object_spacing_m = finest_object_spacing_m
+        self._sampler: Any = None  # built on first use (~1-2 s): a parent that farms out never needs it
+
+    def __getstate__(self) -> tuple:
+        # The collision pieces and the SDF's caches stay behind (see portable_sdf).
+        light = dataclasses.replace(self.obj, parts=[], sdf=portable_sdf(self.obj.sdf))
+        return self.hand, light, self.max_penetration_m, self.finest_object_spacing_m
+
+    def __setstate__(self, state: tuple) -> None:
+        self.__init__(*state)
+
+    def holds_all(self, qpos: np.ndarray) -> np.ndarray:
+        """(M,) bool: True where the grasp of ``qpos`` (M, nq) is proven no deeper than the
+        bound. One call for many grasps costs far less per grasp than one call each
+        (~2 against ~8 ms for Allegro on the wine glass, 16 at a time)."""
+        from pipeline.params import SampleParams
+        from pipeline.sample import GraspSampler, _quat_to_mat
+
+        if self._sampler is None:
+            sample = SampleParams()
+            params = dataclasses.replace(sample, max_penetration_m=self.max_penetration_m, object_refine_spacings_m=(
+                *sample.object_refine_spacings_m, self.finest_object_spacing_m))
+            self._sampler = GraspSampler(self.obj, self.hand, params)
+        pos, quat, joints = _split_qpos(self.hand, np.atleast_2d(qpos))
+        xpos, xmat = self._sampler.kin.forward(pos, _quat_to_mat(quat), joints)
+        _, too_deep, _ = self._sampler.penetration_check(xpos, xmat)
+        return ~too_deep.any(axis=1)
+
+    def holds(self, qpos: np.ndarray) -> bool:
+        """True where the grasp ``qpos`` (nq,) is proven no deeper than the bound."""
+        return bool(self.holds_all(qpos)[0])
 
 
 class GraspOptimizer:
@@ -125,13 +189,18 @@ class GraspOptimizer:
         contact: the contact-map points in use.
         object_sdf: the object's signed distance (``pipeline.sdf.ObjectSDF``).
         params: optimizer parameters.
+        guard: the guard points (default: :func:`guard_points` of ``object_sdf``).
+        certificate: where given, every result is proven within ``max_penetration_m``
+            (``OptimizeParams.certify_penetration``; see :meth:`_certified`).
     """
 
     def __init__(self, hand: HandGeometry, contact: ContactPoints, object_sdf: Any,
-                 params: OptimizeParams, guard: ContactPoints | None = None):
+                 params: OptimizeParams, guard: ContactPoints | None = None,
+                 certificate: PenetrationCertificate | None = None):
         model = hand.model
         self.hand = hand
         self.params = params
+        self.certificate = certificate
         self.configuration = mink.Configuration(model)
         self.kinematics = Kinematics(model, np.concatenate(
             [hand.geom_body, [model.site_bodyid[hand.thumb_site_id]]]))
@@ -291,18 +360,24 @@ class GraspOptimizer:
         (with ``restarts`` = 0 the one descent from ``qpos``)."""
         return self.best_of(self.optimize_starts(qpos))
 
+    def optimize_all(self, qpos: np.ndarray) -> list[GraspResult]:
+        """:meth:`optimize` of every row of ``qpos`` (M, nq), the same results; without
+        restarts the certificate checks all the rows' descents in one call."""
+        if self.params.restarts:
+            return [self.optimize(q) for q in qpos]
+        return self._certified([self._descend(q) for q in qpos])
+
     def optimize_starts(self, qpos: np.ndarray) -> list[GraspResult]:
         """The result from ``qpos`` (nq,) and, after it, those from the ``restarts`` palm
         poses drawn around it (:func:`perturb_palm`, seeded by ``qpos`` itself)."""
-        results = [self._descend(qpos)]
+        starts = [qpos]
         params = self.params
         if params.restarts:
             entropy = np.frombuffer(np.ascontiguousarray(qpos, dtype=float).tobytes(), dtype=np.uint32)
             rng = np.random.default_rng(entropy)
-            results += [self._descend(perturb_palm(qpos, rng, params.restart_translation_m,
-                                                   params.restart_rotation_deg))
-                        for _ in range(params.restarts)]
-        return results
+            starts += [perturb_palm(qpos, rng, params.restart_translation_m, params.restart_rotation_deg)
+                       for _ in range(params.restarts)]
+        return self._certified([self._descend(q) for q in starts])
 
     def best_of(self, results: list[GraspResult]) -> GraspResult:
         """The result that ``restart_choice`` picks among those within
@@ -356,20 +431,44 @@ class GraspOptimizer:
         band = float(np.sum(np.square(np.maximum(excess, 0.0))))
         return disagreements, band
 
-    def _descend(self, qpos: np.ndarray) -> GraspResult:
+    def _descend(self, qpos: np.ndarray) -> tuple[np.ndarray, GraspResult]:
         """Levenberg-Marquardt from ``qpos`` (nq,), after the drive-out phase if ``qpos``
-        penetrates deeper than the bound; see the module docstring."""
+        penetrates deeper than the bound; see the module docstring. Returns the start of the
+        Levenberg-Marquardt phase (``qpos`` or where the drive-out ended) and the result."""
         if self._drive_out is not None:
             self.configuration.update(self.clip_to_limits(qpos))
             self._set_exact_sdf(True)
             if self.penetration_mm() > 1e3 * self.params.max_penetration_m:
-                out = self._drive_out._descend(qpos)
+                _, out = self._drive_out._descend(qpos)
                 result = self._levenberg_marquardt(out.qpos)
-                return dataclasses.replace(result, iterations=out.iterations + result.iterations,
-                                           l_grasp_initial=out.l_grasp_initial)
-        return self._levenberg_marquardt(qpos)
+                return out.qpos, dataclasses.replace(result, iterations=out.iterations + result.iterations,
+                                                     l_grasp_initial=out.l_grasp_initial)
+        return qpos, self._levenberg_marquardt(qpos)
 
-    def _levenberg_marquardt(self, qpos: np.ndarray) -> GraspResult:
+    def _certified(self, descents: list[tuple[np.ndarray, GraspResult]]) -> list[GraspResult]:
+        """The results of :meth:`_descend`, checked by the certificate (where there is one)
+        in one call. A result it cannot prove within the bound came from steps that the
+        samples let through: where the descent's start is proven, it is run again from there
+        with every step proven before it is accepted, ``iterations`` counting both runs' QP
+        solves. Where the start cannot be proven either (a perturbed start, driven out on
+        its samples) the first result stays, marked uncertified."""
+        certificate = self.certificate
+        if certificate is None:
+            return [result for _, result in descents]
+        proven = certificate.holds_all(np.array([result.qpos for _, result in descents]))
+        checked = []
+        for (start, result), ok in zip(descents, proven):
+            if not ok:
+                start = self.clip_to_limits(start)
+                if certificate.holds(start):
+                    again = self._levenberg_marquardt(start, certify_steps=True)
+                    result = dataclasses.replace(again, iterations=result.iterations + again.iterations,
+                                                 l_grasp_initial=result.l_grasp_initial)
+                    ok = certificate.holds(result.qpos)
+            checked.append(dataclasses.replace(result, penetration_certified=bool(ok)))
+        return checked
+
+    def _levenberg_marquardt(self, qpos: np.ndarray, certify_steps: bool = False) -> GraspResult:
         params = self.params
         configuration = self.configuration
         configuration.update(self.clip_to_limits(qpos))
@@ -396,7 +495,8 @@ class GraspOptimizer:
                 configuration.update(configuration.integrate(velocity, 1.0))
                 trial, true_trial, depth = self.scores()
                 # Refused like an increase: a step that pushes the hand into the object.
-                if depth > max(depth_bound_mm, depth_now):
+                if depth > max(depth_bound_mm, depth_now) or (
+                        certify_steps and not self.certificate.holds(configuration.q)):
                     trial = np.inf
             if velocity is not None and trial < value:
                 depth_now = depth
@@ -767,19 +867,21 @@ _WORKER: GraspOptimizer | None = None
 def _init_worker(payload_path: str) -> None:
     global _WORKER
     start_worker()
-    hand_geometry, contact, object_sdf, params = load_payload(payload_path)
-    _WORKER = GraspOptimizer(hand_geometry, contact, object_sdf, params)
+    hand_geometry, contact, object_sdf, params, certificate = load_payload(payload_path)
+    _WORKER = GraspOptimizer(hand_geometry, contact, object_sdf, params, certificate=certificate)
 
 
 def _run_chunk(qpos: np.ndarray) -> list[GraspResult]:
     assert _WORKER is not None
-    return [_WORKER.optimize(q) for q in qpos]
+    return _WORKER.optimize_all(qpos)
 
 
 def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sdf: Any,
                   qpos: np.ndarray, params: OptimizeParams, workers: int = 1,
-                  chunk: int | None = None, description: str = "optimize") -> list[GraspResult]:
-    """Optimizes M configurations (M, nq); ``workers`` > 1 uses worker processes.
+                  chunk: int | None = None, description: str = "optimize",
+                  certificate: PenetrationCertificate | None = None) -> list[GraspResult]:
+    """Optimizes M configurations (M, nq); ``workers`` > 1 uses worker processes, and a
+    ``certificate`` proves every result within the depth bound (``GraspOptimizer``).
 
     Results come back in input order and do not depend on ``workers``. ``chunk`` grasps
     go to a worker at a time; by default about 8 chunks per worker (at most 16 grasps),
@@ -790,13 +892,14 @@ def optimize_qpos(hand_geometry: HandGeometry, contact: ContactPoints, object_sd
         chunk = int(np.clip(np.ceil(len(qpos) / (8 * max(workers, 1))), 1, 16))
     chunks = [qpos[i:i + chunk] for i in range(0, len(qpos), chunk)]
     if workers <= 1 or len(chunks) <= 1:
-        optimizer = GraspOptimizer(hand_geometry, contact, object_sdf, params)
+        optimizer = GraspOptimizer(hand_geometry, contact, object_sdf, params, certificate=certificate)
         # As in a worker: more BLAS threads only spin on the optimizer's 22-column matrices.
         with one_blas_thread():
-            return [optimizer.optimize(q) for q in track(qpos, description, total=len(qpos))]
+            return [result for part in track(chunks, description, total=len(chunks))
+                    for result in optimizer.optimize_all(part)]
     context = worker_context()
     results: list[GraspResult] = []
-    with payload_file((hand_geometry, contact, portable_sdf(object_sdf), params)) as path, \
+    with payload_file((hand_geometry, contact, portable_sdf(object_sdf), params, certificate)) as path, \
             ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context,
                                 initializer=_init_worker, initargs=(path,)) as pool:
         for part in track(pool.map(_run_chunk, chunks), description, total=len(chunks)):
@@ -824,8 +927,10 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
 
     Returns:
         The optimized set (also written), with scores ``residual``, ``l_grasp``,
-        ``l_grasp_initial``, ``iterations``, ``penetration_mm``, ``converged`` and the
-        input's ``contact_energy`` (and other input scores) carried over.
+        ``l_grasp_initial``, ``iterations``, ``penetration_mm``, ``converged``,
+        ``penetration_certified`` (1 where :class:`PenetrationCertificate` proves the
+        depth bound; with ``certify_penetration``) and the input's ``contact_energy`` (and
+        other input scores) carried over.
 
     Raises:
         StageError: D is empty.
@@ -838,8 +943,11 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
     started = time.perf_counter()
     geometry = HandGeometry.from_hand(hand, params)
     contact = ContactPoints.select(contact_map, params, seed)
+    certificate = (PenetrationCertificate(hand, obj, params.max_penetration_m, params.certificate_object_spacing_m)
+                   if params.certify_penetration else None)
     results = optimize_qpos(geometry, contact, obj.sdf, grasp_qpos(hand, grasps), params,
-                            workers=workers, description=f"optimize {grasps.object}/{hand.name}")
+                            workers=workers, description=f"optimize {grasps.object}/{hand.name}",
+                            certificate=certificate)
     qpos = np.stack([r.qpos for r in results])
     palm_pos, palm_quat, joints = _split_qpos(hand, qpos)
     scores = {k: v for k, v in grasps.scores.items()}
@@ -851,6 +959,8 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
         "penetration_mm": np.array([r.penetration_mm for r in results]),
         "converged": np.array([r.converged for r in results], dtype=float),
     })
+    if certificate is not None:
+        scores["penetration_certified"] = np.array([bool(r.penetration_certified) for r in results], dtype=float)
     optimized = dataclasses.replace(
         grasps, intent=getattr(contact_map, "intent", grasps.intent), palm_pos=palm_pos,
         palm_quat=palm_quat, joints=joints, dofs=hand.dofs_from_joints(joints), scores=scores,
@@ -867,6 +977,8 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
         "l_grasp_decreased_fraction": float(decreased.mean()),
         "median_iterations": float(np.median(scores["iterations"])),
         "max_penetration_mm": float(scores["penetration_mm"].max()),
+        "penetration_uncertified": (int(np.count_nonzero(scores["penetration_certified"] == 0.0))
+                                    if certificate is not None else None),
     })
     log.info("optimized %d grasps of %s/%s in %.1f s (%.1f grasps/s); L_grasp decreased on %.0f %%",
              len(optimized), grasps.object, hand.name, elapsed, len(optimized) / elapsed,

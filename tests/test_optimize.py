@@ -91,7 +91,7 @@ def optimized(request, mug, tmp_path_factory):
 def test_writes_the_grasp_set_with_scores(optimized):
     loaded = GraspSet.load(optimized.out / "grasps.npz")
     assert len(loaded) == len(optimized.grasps)
-    for name in ("residual", "l_grasp", "iterations", "penetration_mm", "contact_energy"):
+    for name in ("residual", "l_grasp", "iterations", "penetration_mm", "penetration_certified", "contact_energy"):
         assert name in loaded.scores
     assert np.array_equal(loaded.scores["contact_energy"], optimized.grasps.scores["contact_energy"])
     assert np.all(loaded.scores["iterations"] <= OptimizeParams().max_iterations)
@@ -99,12 +99,14 @@ def test_writes_the_grasp_set_with_scores(optimized):
 
 
 def test_penetration_at_most_two_millimetres(optimized):
-    """The bound holds on the optimizer's own measure (hand samples, box edges, guard points)
-    and on the dense one, which agrees with MuJoCo's contact depth (the test below): without
-    the guard points most of these grasps sank 2-6 mm into the mug between samples."""
+    """The bound holds on the optimizer's own measure (hand samples, box edges, guard points),
+    is proven by the certificate, and holds on the dense measure, which agrees with MuJoCo's
+    contact depth (the test below): without the guard points most of these grasps sank 2-6
+    mm into the mug between samples."""
     from pipeline.optimize import dense_penetration_mm
 
     assert optimized.result.scores["penetration_mm"].max() <= 2.0
+    assert np.all(optimized.result.scores["penetration_certified"] == 1.0)
     dense = dense_penetration_mm(optimized.hand, optimized.mug, grasp_qpos(optimized.hand, optimized.result))
     assert dense.max() <= 2.0, np.sort(dense)[-5:]
 
@@ -272,6 +274,7 @@ def test_workers_do_not_change_results(mug, tmp_path, method, monkeypatch):
     two = optimize_grasps(mug, contact_map, grasps, hand, tmp_path / "two", params, seed=0, workers=2)
     assert np.array_equal(one.palm_pos, two.palm_pos) and np.array_equal(one.joints, two.joints)
     assert np.array_equal(one.scores["residual"], two.scores["residual"])
+    assert np.array_equal(one.scores["penetration_certified"], two.scores["penetration_certified"])
 
 
 def test_grasps_of_another_hand_are_refused(mug, tmp_path):
@@ -360,6 +363,44 @@ def test_dense_penetration_is_mujocos_contact_depth_on_a_convex_object(tmp_path)
         assert np.all(gap <= 0.2) and np.mean(np.abs(gap) <= 0.2) >= 0.8, (dense, mujoco_mm)
 
 
+def plate_through_palm_corner(peak_depth: float, peak_from_middle: float) -> SimpleNamespace:
+    """A 1 mm plate, 80 x 30 mm, whose long edge cuts the x-y corner off Allegro's palm box
+    (the hand at qpos0): the edge's depth in the box rises and falls along it with slope
+    1/sqrt 2, peaking at ``peak_depth`` (m) ``peak_from_middle`` (m) from the edge's middle,
+    where one of its guard points lies (they are ``guard_edge_spacing_m`` apart from there).
+    Returns the hand, its model and data, the palm geom, the plate as a PreparedObject, the
+    edge's direction and middle, and the palm geom's frame."""
+    import mujoco
+    import trimesh
+
+    from pipeline.sdf import ObjectSDF
+
+    hand = load_hand("allegro")
+    model = hand.model
+    palm = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "palm_collision")
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    mujoco.mj_kinematics(model, data)
+    # Copies: the plate stays where the palm is now when the data moves on.
+    rotation, centre = data.geom_xmat[palm].reshape(3, 3).copy(), data.geom_xpos[palm].copy()
+    a, b, _ = model.geom_size[palm]
+    length, height, thickness = 0.08, 0.03, 0.001
+    along = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)  # the edge, across the box's x-y corner
+    away = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)  # the plate's side, out of the box
+    peak = np.array([a - peak_depth, b - peak_depth, 0.0])
+    middle = peak + peak_from_middle * along
+    plate = trimesh.creation.box((length, height, thickness))
+    local, world = np.eye(4), np.eye(4)
+    local[:3, :3], local[:3, 3] = np.column_stack([along, away, [0.0, 0.0, 1.0]]), middle + 0.5 * height * away
+    world[:3, :3], world[:3, 3] = rotation, centre
+    plate.apply_transform(world @ local)
+    sdf = ObjectSDF.build(plate, resolution=64, padding_m=0.05)
+    obj = PreparedObject(name="plate", path=Path("."), mesh=plate, parts=[], mjcf_path=Path("."), info={}, sdf=sdf)
+    return SimpleNamespace(hand=hand, model=model, data=data, palm=palm, obj=obj, along=along, away=away,
+                           middle=middle, length=length, thickness=thickness, rotation=rotation, centre=centre,
+                           corner=np.array([a, b, 0.0]))
+
+
 def test_an_object_edge_through_the_palm_is_measured_between_its_guard_points():
     """A 1 mm plate whose long edge cuts a corner off Allegro's palm box: the edge's depth in
     the box rises and falls along it (slope 1/sqrt 2), peaking at 2.3 mm 2 mm from the
@@ -370,42 +411,93 @@ def test_an_object_edge_through_the_palm_is_measured_between_its_guard_points():
     in the palm (2.30 mm deep, benchmarks/bench_optimize_sweep.py)."""
     import dataclasses
 
-    import mujoco
-    import trimesh
-
-    from pipeline.geometry import nearest_part
-    from pipeline.sdf import ObjectSDF
-
-    hand = load_hand("allegro")
-    model = hand.model
-    palm = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "palm_collision")
-    data = mujoco.MjData(model)
-    data.qpos[:] = model.qpos0
-    mujoco.mj_kinematics(model, data)
-    rotation, centre = data.geom_xmat[palm].reshape(3, 3), data.geom_xpos[palm]
-    a, b, _ = model.geom_size[palm]
-    peak_depth, length, height, thickness = 0.0023, 0.08, 0.03, 0.001
-    along = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)  # the edge, across the box's x-y corner
-    away = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)  # the plate's side, out of the box
-    peak = np.array([a - peak_depth, b - peak_depth, 0.0])
-    middle = peak + 0.002 * along  # 80 mm edges: the 4 mm points lie 2 mm either side of the peak
-    plate = trimesh.creation.box((length, height, thickness))
-    local, world = np.eye(4), np.eye(4)
-    local[:3, :3], local[:3, 3] = np.column_stack([along, away, [0.0, 0.0, 1.0]]), middle + 0.5 * height * away
-    world[:3, :3], world[:3, 3] = rotation, centre
-    plate.apply_transform(world @ local)
-    sdf = ObjectSDF.build(plate, resolution=64, padding_m=0.05)
-    edge = np.linspace(-0.5 * length, 0.5 * length, 4001)[:, None] * along + middle
-    true_mm = max(-1e3 * nearest_part(model, data, np.array([palm]), (edge + [0.0, 0.0, z]) @ rotation.T + centre)[0].min()
-                  for z in (-0.5 * thickness, 0.5 * thickness))
+    peak_depth = 0.0023
+    # 80 mm edges: the 4 mm points lie 2 mm either side of the peak.
+    scene = plate_through_palm_corner(peak_depth, 0.002)
+    true_mm = plate_edge_depth_mm(scene)
     assert true_mm == pytest.approx(1e3 * peak_depth, abs=1e-6)
-    contact = ContactPoints(np.array([[0.3, 0.3, 0.3]]), np.array([[0.0, 0.0, 1.0]]), np.array([True]))
 
     def measured_mm(params: OptimizeParams) -> float:
-        optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), contact, sdf, params)
-        optimizer.configuration.update(model.qpos0)
-        return optimizer.penetration_mm()
+        return sampled_depth_mm(scene, params)
 
     params = OptimizeParams()
     assert true_mm - measured_mm(params) <= 1e3 * params.guard_edge_spacing_m / 2 / np.sqrt(2) + 1e-6
     assert true_mm - measured_mm(dataclasses.replace(params, guard_edge_spacing_m=params.guard_spacing_m)) > 1.0
+
+
+def plate_edge_depth_mm(scene: SimpleNamespace, qpos: np.ndarray | None = None) -> float:
+    """Depth of the plate's long edge in the palm box at ``qpos`` (default the scene's),
+    measured every 0.02 mm along both of its near corners, millimetres."""
+    import mujoco
+
+    from pipeline.geometry import nearest_part
+
+    data = scene.data
+    data.qpos[:] = scene.model.qpos0 if qpos is None else qpos
+    mujoco.mj_kinematics(scene.model, data)
+    edge = np.linspace(-0.5 * scene.length, 0.5 * scene.length, 4001)[:, None] * scene.along + scene.middle
+    world = [(edge + [0.0, 0.0, z]) @ scene.rotation.T + scene.centre for z in (-0.5, 0.5) * np.array(scene.thickness)]
+    return max(-1e3 * nearest_part(scene.model, data, np.array([scene.palm]), w)[0].min() for w in world)
+
+
+def sampled_depth_mm(scene: SimpleNamespace, params: OptimizeParams) -> float:
+    """The optimizer's own penetration measure of the plate scene at qpos0."""
+    contact = ContactPoints(np.array([[0.3, 0.3, 0.3]]), np.array([[0.0, 0.0, 1.0]]), np.array([True]))
+    optimizer = GraspOptimizer(HandGeometry.from_hand(scene.hand, params), contact, scene.obj.sdf, params)
+    optimizer.configuration.update(scene.model.qpos0)
+    return optimizer.penetration_mm()
+
+
+def test_the_certificate_proves_what_the_samples_cannot():
+    """The plate's edge peaks 2.3 mm deep in the palm 1 mm from its nearest guard points, which
+    read 1.59 mm: the optimizer's samples see a grasp within the 2 mm bound, the certificate
+    refuses it. At 1.5 mm deep it proves the same placement, also after a round trip through
+    pickle (how it reaches a worker process)."""
+    import pickle
+
+    from pipeline.optimize import PenetrationCertificate
+
+    params = OptimizeParams()
+    verdicts = {}
+    for peak_depth in (0.0023, 0.0015):
+        scene = plate_through_palm_corner(peak_depth, 0.001)
+        assert plate_edge_depth_mm(scene) == pytest.approx(1e3 * peak_depth, abs=1e-6)
+        certificate = PenetrationCertificate(scene.hand, scene.obj, params.max_penetration_m,
+                                             params.certificate_object_spacing_m)
+        shipped = pickle.loads(pickle.dumps(certificate))
+        verdicts[peak_depth] = (sampled_depth_mm(scene, params), certificate.holds(scene.model.qpos0),
+                                shipped.holds(scene.model.qpos0))
+    sampled, holds, shipped_holds = verdicts[0.0023]
+    assert sampled < 2.0 and not holds and not shipped_holds, verdicts
+    assert verdicts[0.0015][1:] == (True, True), verdicts
+
+
+def test_a_descent_the_samples_let_too_deep_is_run_again_under_the_certificate():
+    """An attractive point beyond the palm's corner pulls the palm onto the plate's edge, which
+    starts 1 mm deep. With a per-step allowance of the whole 2 mm bound the samples stop the
+    palm where the edge is 2.04 mm deep between them; with the certificate the result is
+    proven, no deeper than the bound along the edge nor on the dense measure, and still
+    closer to the point than the start."""
+    import dataclasses
+
+    from pipeline.optimize import PenetrationCertificate, dense_penetration_mm
+
+    scene = plate_through_palm_corner(0.001, 0.001)
+    normal = scene.rotation @ np.array([0.0, 0.0, 1.0])
+    point = (scene.corner + [0.0, 0.0, 0.5 * scene.thickness] + 0.004 * scene.away) @ scene.rotation.T + scene.centre
+    contact = ContactPoints(point[None], normal[None], np.array([True]))
+    params = dataclasses.replace(OptimizeParams(), penetration_allowance_m=OptimizeParams().max_penetration_m)
+    geometry = HandGeometry.from_hand(scene.hand, params)
+    certificate = PenetrationCertificate(scene.hand, scene.obj, params.max_penetration_m,
+                                         params.certificate_object_spacing_m)
+    assert certificate.holds(scene.model.qpos0)
+    sampled = GraspOptimizer(geometry, contact, scene.obj.sdf, params).optimize_all(scene.model.qpos0[None])[0]
+    proven = GraspOptimizer(geometry, contact, scene.obj.sdf, params, certificate=certificate).optimize_all(
+        scene.model.qpos0[None])[0]
+    assert sampled.penetration_certified is None and sampled.penetration_mm <= 2.0
+    assert plate_edge_depth_mm(scene, sampled.qpos) > 2.0
+    assert proven.penetration_certified
+    assert plate_edge_depth_mm(scene, proven.qpos) <= 2.0
+    assert dense_penetration_mm(scene.hand, scene.obj, proven.qpos[None], samples_per_cm2=400.0)[0] <= 2.0
+    assert proven.l_grasp < proven.l_grasp_initial
+    assert proven.iterations > sampled.iterations  # both runs' QP solves

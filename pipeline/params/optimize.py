@@ -128,6 +128,23 @@ class OptimizeParams:
     max_penetration_m: float = 0.002
     """A step that leaves the hand deeper in the object than this, and deeper than before
     the step, is refused like one that raises L (the stage's 2 mm acceptance bound)."""
+    certify_penetration: bool = True
+    """Prove every result of the stage within ``max_penetration_m``, not only on its samples
+    (:class:`pipeline.optimize.PenetrationCertificate`, the sample stage's final check: the
+    signed distance is 1-Lipschitz, so cells of the hand's surfaces and covers of the
+    object's, refined where needed, bound the depth between the samples too). A descent
+    whose result the check cannot prove is run again from its start with every step proven
+    before it is accepted. The optimizer's samples alone let an edge of the hand crossing an
+    edge of the object sink up to 2.19 mm (benchmarks/bench_optimize_sweep.py at 699fa3d,
+    6 of 17942 grasps). This project's choice; the check errs on the safe side by up to its
+    finest cells, so a few grasps stop a little shallower than the samples would let them."""
+    certificate_object_spacing_m: float = 0.0004
+    """Finest spacing of the certificate's object-surface covers, metres, below the sample
+    stage's own (``SampleParams.object_refine_spacings_m``, whose finest cover of radius
+    ~0.56 mm fails any object point deeper than ~1.4 mm in a hand part): a cover of radius
+    ~0.28 mm fails those deeper than ~1.7 mm. It is measured only around the points the
+    coarser covers leave unsettled, and costs ~1 s and ~50 MB per worker on a 560 cm^2
+    object (the wine glass). This project's choice."""
     drive_out_penetrating_start: bool = True
     """A start deeper than ``max_penetration_m`` is first driven out of the object: a
     phase of up to ``max_iterations`` QP solves on L plus the object surface inside hand
