@@ -157,6 +157,12 @@ def process_start(payload: Path, numba_cache: Path | None) -> list[float]:
     return [float(x) for x in out.split()[-3:]]
 
 
+def optimize_in_chunks(optimizer, qpos: np.ndarray, chunk: int = 16) -> list:
+    """``optimizer.optimize_all`` on ``chunk`` rows of ``qpos`` (M, nq) at a time, as a worker
+    of the stage gets them (the certificate checks a chunk's descents in one call)."""
+    return [result for i in range(0, len(qpos), chunk) for result in optimizer.optimize_all(qpos[i:i + chunk])]
+
+
 def recheck_deepest(hand, obj, qpos: np.ndarray, dense_mm: np.ndarray) -> np.ndarray:
     """The grasps of ``qpos`` (M, nq) whose dense depth ``dense_mm`` (M,) exceeds
     ``RECHECK_FROM_MM``, measured again at ``RECHECK_SAMPLES_PER_CM2``: (K,) mm."""
@@ -264,6 +270,7 @@ def main() -> None:
     from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import (
         GraspOptimizer,
+        PenetrationCertificate,
         dense_penetration_mm,
         grasp_qpos,
         optimize_grasps,
@@ -328,15 +335,17 @@ def main() -> None:
         all_qpos = grasp_qpos(hand, D)
         # numpy's default BLAS threads first, then one thread as every worker and the stage's
         # in-process path run it: the optimizer's matrices are small (22 columns).
-        warm = GraspOptimizer(geometry, contact, obj.sdf, params)
+        # With the stage's certificate, and the grasps in chunks as a worker gets them.
+        certificate = PenetrationCertificate(hand, obj, params.max_penetration_m, params.certificate_object_spacing_m)
+        warm = GraspOptimizer(geometry, contact, obj.sdf, params, certificate=certificate)
         warm.optimize(all_qpos[0])
         default_threads = blas_threads()
         start, cpu = time.perf_counter(), cpu_seconds()
-        threaded_results = [warm.optimize(q) for q in all_qpos]
+        threaded_results = optimize_in_chunks(warm, all_qpos)
         threaded_seconds, threaded_cpu = time.perf_counter() - start, cpu_seconds() - cpu
         with one_blas_thread():
             start, cpu = time.perf_counter(), cpu_seconds()
-            warm_results = [warm.optimize(q) for q in all_qpos]
+            warm_results = optimize_in_chunks(warm, all_qpos)
             warm_seconds, warm_cpu = time.perf_counter() - start, cpu_seconds() - cpu
         for label, found, wall, cpu_s in (
                 (f"mink + daqp, 1 warm optimizer in this process, {default_threads} BLAS threads (no start-up)",
@@ -355,11 +364,11 @@ def main() -> None:
         if kernels.AVAILABLE:
             kernels.AVAILABLE = False
             try:
-                reference = GraspOptimizer(geometry, contact, obj.sdf, params)
+                reference = GraspOptimizer(geometry, contact, obj.sdf, params, certificate=certificate)
                 reference.optimize(all_qpos[0])
                 with one_blas_thread():
                     start_cpu = cpu_seconds()
-                    reference_results = [reference.optimize(q) for q in all_qpos]
+                    reference_results = optimize_in_chunks(reference, all_qpos)
                     numpy_rate = len(all_qpos) / (cpu_seconds() - start_cpu)
             finally:
                 kernels.AVAILABLE = True
@@ -448,25 +457,30 @@ def main() -> None:
         full_rates = {}
         full_defaults = {}  # intent -> (the stage default's result, seconds)
         hand_rows = []  # the L_grasp goal per hand: Allegro's from this loop, the others' below
-        # The stage's defaults, then the same D without the guard points and box-edge samples
-        # (the optimizer before they were added): what the dense 2 mm bound costs, this run.
-        unguarded = dataclasses.replace(params, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
-        for (label, variant), intent in itertools.product(
-                (("", params), (", without guard points or edge samples", unguarded)), FULL_SIZE_INTENTS):
+        # The stage's defaults, then the same D without the penetration certificate, and
+        # without it, the guard points and the box-edge samples (the optimizer before they
+        # were added): what the proven 2 mm bound costs, and what its samples cost, this run.
+        uncertified = dataclasses.replace(params, certify_penetration=False)
+        unguarded = dataclasses.replace(uncertified, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
+        full_variants = {"stage": ("", params), "uncertified": (", without the certificate", uncertified),
+                         "unguarded": (", without the certificate, guard points or edge samples", unguarded)}
+        for (kind, (label, variant)), intent in itertools.product(full_variants.items(), FULL_SIZE_INTENTS):
             start, cpu = time.perf_counter(), cpu_seconds()
-            full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}{bool(label)}",
+            full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}_{kind}",
                                    variant, seed=0, workers=2)
             seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
-            full_rates[intent, bool(label)] = len(full_D) / seconds
+            full_rates[intent, kind] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             full_qpos = grasp_qpos(hand, full)
             dense = dense_penetration_mm(hand, obj, full_qpos)  # untimed: a check
             recheck = "-" if label else recheck_cell(recheck_deepest(hand, obj, full_qpos, dense))
+            certified = full.scores.get("penetration_certified")
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
                               f"{100 * np.mean(dense > 2.0):.1f} %", recheck,
+                              "-" if certified is None else f"{int(certified.sum())} of {len(certified)}",
                               "met" if len(full_D) / seconds >= 50 else "not met"])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
@@ -559,7 +573,8 @@ cores for Allegro.
 {markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",
                  "mean iterations", "L_grasp decreased", "max penetration mm",
                  "dense depth mm: median / p90 / max", "dense depth > 2 mm",
-                 f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm", "goal >= 50 grasps/s"],
+                 f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm",
+                 "proven within 2 mm (certificate)", "goal >= 50 grasps/s"],
                 full_rows)}
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
@@ -570,10 +585,13 @@ cores for Allegro.
   contact depth on a convex object: tests/test_optimize.py). Its box edges are sampled
   every 2 mm, where the optimizer's own edge samples lie, so the grasps deeper than
   {RECHECK_FROM_MM:g} mm on it are measured again at {RECHECK_SAMPLES_PER_CM2:g} per cm^2 (1 mm apart; the stage's
-  rows only). Without the guard points and
-  edge samples a part sinks deeper between the samples. What the guard costs, this run:
-  {", ".join(f"{intent} {full_rates[intent, True] / full_rates[intent, False]:.2f}x the time" for intent in FULL_SIZE_INTENTS)}
-  of the optimizer without it.
+  rows only). Neither is a proof: the stage's certificate (`optimize.PenetrationCertificate`,
+  `OptimizeParams.certify_penetration`) proves each grasp within 2 mm on the whole of both
+  surfaces, and a descent it cannot prove is run again under it. What the certificate costs,
+  this run: {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x the time" for intent in FULL_SIZE_INTENTS)}
+  of the optimizer without it. Without the guard points and edge samples a part sinks deeper
+  between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
+  (both without the certificate).
 
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).
@@ -640,8 +658,8 @@ what the stage could reach with no Python left at all.
 {markdown_table(["intent", "grasps", "ms per QP solve", "timed: kernels, daqp, MuJoCo", "the rest",
                  "full-size grasps/s", "with no Python at all (at most)"],
                 [[intent, len(all_qpos), split[intent][0], f"{100 * split[intent][1]:.0f} %",
-                  f"{100 * (1 - split[intent][1]):.0f} %", full_rates[intent, False],
-                  full_rates[intent, False] / split[intent][1]] for intent in FULL_SIZE_INTENTS])}
+                  f"{100 * (1 - split[intent][1]):.0f} %", full_rates[intent, "stage"],
+                  full_rates[intent, "stage"] / split[intent][1]] for intent in FULL_SIZE_INTENTS])}
 
 The largest timed callees, intent `{FULL_SIZE_INTENTS[0]}`:
 

@@ -7,10 +7,11 @@ Menagerie's Allegro hand through its card (``tests/fixtures/menagerie_allegro``)
 nobody here wrote. Per object x hand x intent: the sampler's default D, every
 ``EVERY``-th grasp optimized by the stage's ``optimize_grasps`` with its defaults on 2
 workers, then measured by ``optimize.dense_penetration_mm`` (25 samples per cm^2 on both
-surfaces) and the grasps deeper than 1.4 mm there again at 100 per cm^2
-(``bench_optimize.recheck_deepest``).
+surfaces), the grasps deeper than 1.4 mm there again at 100 per cm^2
+(``bench_optimize.recheck_deepest``) and the deepest of them at 400 per cm^2; and counted
+where the stage's certificate proves them within 2 mm (``penetration_certified``).
 
-Writes reports/benchmarks/optimize_sweep.md (38 min on 2 cores at 699fa3d; a sweep of
+Writes reports/benchmarks/optimize_sweep.md (38 min on 2 cores at 699fa3d, before the certificate; a sweep of
 ``make bench``, left out of ``make bench-quick``).
 
 Run: ``.venv/bin/python -m benchmarks.bench_optimize_sweep [--every N] [--objects a,b] [--hands a,b]``
@@ -28,11 +29,14 @@ os.environ.setdefault("CONTACTGRASP_NO_PROGRESS", "1")
 
 import numpy as np  # noqa: E402
 
-from benchmarks.bench_optimize import ROOT, recheck_cell, recheck_deepest  # noqa: E402
+from benchmarks.bench_optimize import RECHECK_FROM_MM, ROOT, recheck_cell, recheck_deepest  # noqa: E402
 from benchmarks.bench_sample import prepare  # noqa: E402
 from benchmarks.common import markdown_table, write_report  # noqa: E402
 
 EVERY = 8
+FINEST_SAMPLES_PER_CM2 = 400.0
+"""The deepest grasp of every item is measured again at this density (0.5 mm apart, ~4 s a
+grasp): the 1 mm recheck read 1.41 mm where this one reads 2.03 (hammer x Barrett)."""
 """Every EVERY-th grasp of each D is optimized (about 270 of ~2150)."""
 INTENTS = ("use", "handoff")
 MENAGERIE_CARD = ROOT / "tests" / "fixtures" / "menagerie_allegro" / "card.toml"
@@ -67,7 +71,8 @@ def main() -> None:
     hands = hand_specs(args.hands.split(",") if args.hands else None)
     params = OptimizeParams()
     started, load_start = time.perf_counter(), os.getloadavg()
-    rows, totals = [], {"grasps": 0, "deep": 0, "finer_deep": 0, "max": 0.0, "least_decrease": 1.0}
+    rows, totals = [], {"grasps": 0, "deep": 0, "finer_deep": 0, "max": 0.0, "least_decrease": 1.0,
+                        "uncertified": 0}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in objects:
@@ -93,23 +98,31 @@ def main() -> None:
                     qpos = grasp_qpos(hand, result)
                     dense = dense_penetration_mm(hand, obj, qpos)
                     finer = recheck_deepest(hand, obj, qpos, dense)
+                    # The deepest grasp by the finest measure so far, once more at 0.5 mm.
+                    deepest = (np.flatnonzero(dense > RECHECK_FROM_MM)[np.argmax(finer)] if finer.size
+                               else int(np.argmax(dense)))
+                    finest = float(dense_penetration_mm(hand, obj, qpos[deepest][None],
+                                                        samples_per_cm2=FINEST_SAMPLES_PER_CM2)[0])
                     scores = result.scores
+                    uncertified = int(np.count_nonzero(scores["penetration_certified"] == 0.0))
                     decreased = float(np.mean(scores["l_grasp"] < scores["l_grasp_initial"]))
                     rows.append([name, label, intent, f"{len(D)} of {len(full_D)}", seconds, len(D) / seconds,
                                  f"{100 * decreased:.1f} %", float(np.median(scores["residual"])),
                                  float(np.mean(scores["iterations"])), float(scores["penetration_mm"].max()),
                                  f"{np.median(dense):.2f} / {dense.max():.2f}", int(np.count_nonzero(dense > 2.0)),
-                                 recheck_cell(finer)])
+                                 recheck_cell(finer), finest, f"{len(D) - uncertified} of {len(D)}"])
                     totals["grasps"] += len(D)
                     totals["deep"] += int(np.count_nonzero(dense > 2.0))
                     totals["finer_deep"] += int(np.count_nonzero(finer > 2.0))
-                    totals["max"] = max(totals["max"], float(dense.max()), float(finer.max(initial=0.0)))
+                    totals["max"] = max(totals["max"], float(dense.max()), float(finer.max(initial=0.0)), finest)
+                    totals["uncertified"] += uncertified
                     totals["least_decrease"] = min(totals["least_decrease"], decreased)
                     print(rows[-1], flush=True)
     end_load = os.getloadavg()
     header = ["object", "hand", "intent", "grasps (of D)", "seconds", "grasps/s", "L_grasp decreased", "median L",
               "mean iterations", "max penetration mm (optimizer)", "dense depth mm: median / max",
-              "dense depth > 2 mm", "1 mm recheck of those > 1.4 mm: grasps / max mm / > 2 mm"]
+              "dense depth > 2 mm", f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm",
+              "deepest of them at 0.5 mm", "proven within 2 mm (certificate)"]
     hand_note = ("Menagerie's Allegro (its card in tests/fixtures/menagerie_allegro) is included."
                  if any(label == "menagerie_allegro" for label, _ in hands)
                  else "Menagerie's Allegro is left out: ../shared/data is not beside the project.")
@@ -124,12 +137,16 @@ optimized by the stage's `optimize_grasps` (its defaults, 2 workers). {hand_note
 *dense depth* measures the same grasps at 25 samples per cm^2 on both surfaces, every mesh
 edge included (`pipeline.optimize.dense_penetration_mm`), and the grasps deeper than
 1.4 mm there again at 100 per cm^2 (1 mm apart: the 25-per-cm^2 measure's box edges, cylinder
-rims and object edges lie where the optimizer's own samples do). The rates are of a small
+rims and object edges lie where the optimizer's own samples do), and the deepest grasp of each
+item once more at {FINEST_SAMPLES_PER_CM2:g} per cm^2 (0.5 mm apart). None of these measures is a proof;
+the stage's certificate (`pipeline.optimize.PenetrationCertificate`) is one, and a descent it
+cannot prove is run again under it. The rates are of a small
 D (start-up included) and only compare within this table; `optimize.md` measures the
 throughput goal at full size.
 
 - Grasps: {totals["grasps"]}; deeper than 2 mm on the dense measure: {totals["deep"]}, on the 1 mm
-  recheck: {totals["finer_deep"]}; deepest of either measure {totals["max"]:.2f} mm (goal: at most 2 mm).
+  recheck: {totals["finer_deep"]}; deepest of any measure {totals["max"]:.2f} mm (goal: at most 2 mm);
+  not proven within 2 mm by the certificate: {totals["uncertified"]}.
 - L_grasp decreased on at least {100 * totals["least_decrease"]:.1f} % of every item's grasps (goal: >= 95 %).
 
 {markdown_table(header, rows)}
