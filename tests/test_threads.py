@@ -58,7 +58,9 @@ def test_optimize_workers_run_one_blas_thread(bottle, method):
     hand, params = load_hand("allegro"), OptimizeParams()
     contact_map = attractive_vertices(bottle)
     payload = (HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
-               portable_sdf(bottle.sdf), params)
+               portable_sdf(bottle.sdf), params,
+               optimize_module.PenetrationCertificate(hand, bottle, params.max_penetration_m,
+                                                      params.certificate_object_spacing_m))
     with payload_file(payload) as path:
         assert threads_in_a_worker(method, optimize_module._init_worker, path) == 1
 
@@ -125,9 +127,9 @@ def test_optimizing_in_this_process_runs_one_blas_thread_and_gives_the_threads_b
     seen = []
 
     class Recording(optimize_module.GraspOptimizer):
-        def optimize(self, qpos):
+        def optimize_all(self, qpos):
             seen.append(blas_threads())
-            return super().optimize(qpos)
+            return super().optimize_all(qpos)
 
     monkeypatch.setattr(optimize_module, "GraspOptimizer", Recording)
     qpos = hand.qpos(np.array([[0.0, 0.0, 0.25], [0.02, 0.0, 0.25]]), np.array([1.0, 0.0, 0.0, 0.0]),
