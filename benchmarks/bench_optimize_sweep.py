@@ -11,8 +11,8 @@ surfaces), the grasps deeper than 1.4 mm there again at 100 per cm^2
 (``bench_optimize.recheck_deepest``) and the deepest of them at 400 per cm^2; and counted
 where the stage's certificate proves them within 2 mm (``penetration_certified``).
 
-Writes reports/benchmarks/optimize_sweep.md (38 min on 2 cores at 699fa3d, before the certificate; a sweep of
-``make bench``, left out of ``make bench-quick``).
+Writes reports/benchmarks/optimize_sweep.md (49 min on 2 cores at d18d943, part of it beside
+a CI run; a sweep of ``make bench``, left out of ``make bench-quick``).
 
 Run: ``.venv/bin/python -m benchmarks.bench_optimize_sweep [--every N] [--objects a,b] [--hands a,b]``
 """
@@ -34,10 +34,10 @@ from benchmarks.bench_sample import prepare  # noqa: E402
 from benchmarks.common import markdown_table, write_report  # noqa: E402
 
 EVERY = 8
+"""Every EVERY-th grasp of each D is optimized (about 270 of ~2150)."""
 FINEST_SAMPLES_PER_CM2 = 400.0
 """The deepest grasp of every item is measured again at this density (0.5 mm apart, ~4 s a
 grasp): the 1 mm recheck read 1.41 mm where this one reads 2.03 (hammer x Barrett)."""
-"""Every EVERY-th grasp of each D is optimized (about 270 of ~2150)."""
 INTENTS = ("use", "handoff")
 MENAGERIE_CARD = ROOT / "tests" / "fixtures" / "menagerie_allegro" / "card.toml"
 SHARED_HAND_XML = ROOT.parent / "shared" / "data" / "menagerie_wonik_allegro" / "right_hand.xml"
