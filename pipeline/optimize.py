@@ -164,17 +164,14 @@ class PenetrationCertificate:
         bound. One call for many grasps costs far less per grasp than one call each
         (~2 against ~8 ms for Allegro on the wine glass, 16 at a time)."""
         from pipeline.params import SampleParams
-        from pipeline.sample import GraspSampler, _quat_to_mat
+        from pipeline.sample import GraspSampler
 
         if self._sampler is None:
             sample = SampleParams()
             params = dataclasses.replace(sample, max_penetration_m=self.max_penetration_m, object_refine_spacings_m=(
                 *sample.object_refine_spacings_m, self.finest_object_spacing_m))
             self._sampler = GraspSampler(self.obj, self.hand, params)
-        pos, quat, joints = _split_qpos(self.hand, np.atleast_2d(qpos))
-        xpos, xmat = self._sampler.kin.forward(pos, _quat_to_mat(quat), joints)
-        _, too_deep, _ = self._sampler.penetration_check(xpos, xmat)
-        return ~too_deep.any(axis=1)
+        return self._sampler.proven_within_bound(*_split_qpos(self.hand, np.atleast_2d(qpos)))
 
     def holds(self, qpos: np.ndarray) -> bool:
         """True where the grasp ``qpos`` (nq,) is proven no deeper than the bound."""
@@ -384,12 +381,16 @@ class GraspOptimizer:
         ``max_penetration_m`` (among all if none is): least L, or best :meth:`map_fit`
         (fewest label disagreements, or least band violation) then least L; with
         ``iterations`` the QP solves of all of them and the first one's initial L_grasp
-        (the given start's)."""
+        (the given start's). Where some results are proven within the bound
+        (``penetration_certified``) the pick is among those alone: the others are within
+        it on the optimizer's samples only."""
         choice = self.params.restart_choice
-        fits = ([self.map_fit(r.qpos) for r in results] if choice != "residual" and len(results) > 1
-                else [(0, 0.0)] * len(results))
-        best = results[restart_pick([r.residual for r in results], [r.penetration_mm for r in results], fits,
-                                    choice, 1e3 * self.params.max_penetration_m)]
+        proven = [r for r in results if r.penetration_certified]
+        pool = proven or results
+        fits = ([self.map_fit(r.qpos) for r in pool] if choice != "residual" and len(pool) > 1
+                else [(0, 0.0)] * len(pool))
+        best = pool[restart_pick([r.residual for r in pool], [r.penetration_mm for r in pool], fits,
+                                 choice, 1e3 * self.params.max_penetration_m)]
         if len(results) == 1:
             return best
         return dataclasses.replace(best, iterations=sum(r.iterations for r in results),

@@ -1362,6 +1362,14 @@ class GraspSampler:
         object_deep, object_depth = self.object_certificate(xpos, xmat, columns, certify, mask)
         return clearance, hand_deep | object_deep, np.maximum(hand_depth, object_depth)
 
+    def proven_within_bound(self, palm_pos: np.ndarray, palm_quat: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """(M,) bool: True where :meth:`penetration_check` proves every body of the hand
+        posed by ``palm_pos`` (M, 3) metres, ``palm_quat`` (M, 4) w-first and ``joints``
+        (M, n_joints) radians no deeper than ``max_penetration_m``."""
+        xpos, xmat = self.kin.forward(palm_pos, _quat_to_mat(palm_quat), joints)
+        _, too_deep, _ = self.penetration_check(xpos, xmat)
+        return ~too_deep.any(axis=1)
+
     def hand_certificate(self, xpos: np.ndarray, xmat: np.ndarray, bodies: np.ndarray | None = None,
                          certify: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hand geom surfaces inside the object, bounded through cells of the geoms' charts.

@@ -323,6 +323,12 @@ def test_map_choices_keep_the_result_that_reproduces_the_map(mug, barrett_demos)
                               ).best_of(results)
         assert np.array_equal(kept.qpos, demos[0]) and kept.iterations == 9
     assert by_residual.best_of(results).residual == 0.01
+    # A result the certificate proves within the bound goes before one within it on the
+    # samples alone, whatever their L; with none proven the samples decide as above.
+    proven = dataclasses.replace(results[1], penetration_certified=True)
+    unproven = [dataclasses.replace(r, penetration_certified=False) for r in (results[0], results[2])]
+    assert by_residual.best_of([unproven[0], proven, unproven[1]]).residual == 0.02
+    assert by_residual.best_of(unproven).residual == 0.01
     with pytest.raises(UnknownNameError, match="restart choice 'contact'.*available: band, labels, residual"):
         Params().with_overrides({"optimize": {"restart_choice": "contact"}}, source="params.toml")
 
