@@ -1,0 +1,237 @@
+"""What sets the length of a descent: the optimizer's steps, measured one by one.
+
+``bench_optimize`` finds 21-28 QP solves per grasp on the mug's Allegro D (use / handoff),
+which with the per-solve cost sets the stage's rate. This benchmark asks what holds each
+step back. For every step that lowers L it records the decrease that the linear model at
+the point (the tasks' stacked weighted residual e and Jacobian W: ``|e|^2 - |e + W dq|^2``)
+gives four steps: the undamped Gauss-Newton step, the damped one without the QP's limits,
+the QP's step with its limits at the least damping the loop allows, and the step taken
+(damped, limited); then the decrease L actually makes, the share of the gap to where the
+descent ends that it closes, whether some component of dq is at the trust region's box
+(``tasks.StepLimit``), the angle to the previous step, and the share of the contact points
+in reach whose nearest hand part changes. It does so for the stage's defaults, a trust
+region twice as large, and without the hard non-penetration rows (``penetration_limit``),
+on the D that ``bench_optimize`` samples, both intents, without the certificate (its
+re-runs would mix two descents' steps). Each variant's rate is timed on a plain pass; the
+recorded pass runs the same descents again.
+
+Writes reports/benchmarks/optimize_steps.md (~1 min on 2 cores).
+Run: ``.venv/bin/python -m benchmarks.bench_optimize_steps``
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.bench_optimize import APPROACH_POINTS, FULL_SIZE_INTENTS, HAND, OBJECT, ROOT, cpu_seconds
+from benchmarks.common import markdown_table, write_report
+
+TRUST_SCALE = 2.0
+"""The larger trust region's factor on all three of its bounds."""
+
+
+def recording_optimizer(base: type) -> type:
+    """A subclass of ``base`` (``pipeline.optimize.GraspOptimizer``) that records every step
+    that lowers the frozen L in ``records``: (descent, L before less the parked points'
+    constant, the model's decrease for [the step taken, the same damped step without the box
+    and the rows, the undamped Gauss-Newton step, the step with the limits and the least
+    damping], actual decrease, dq in units of the box
+    (nv,), share of nearest parts changed, L before)."""
+    from pipeline.tasks import StepLimit
+
+    class Recording(base):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.box = next(limit.bound for limit in self.limits if isinstance(limit, StepLimit))
+            self.records: list[tuple] = []
+            self.descents = 0
+            self._pending: tuple | None = None
+
+        def _levenberg_marquardt(self, qpos, certify_steps=False):
+            self.descents += 1
+            return super()._levenberg_marquardt(qpos, certify_steps)
+
+        def step(self, damping):
+            velocity = super().step(damping)
+            if velocity is not None:
+                configuration = self.configuration
+                residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
+                W = np.vstack([r[0] for r in residuals])
+                e = -np.concatenate([r[1] for r in residuals])
+                H = W.T @ W
+                H.flat[:: len(H) + 1] += damping + sum(r[2] for r in residuals)
+                unlimited = -np.linalg.solve(H, W.T @ e)  # the same damped model, no box or rows
+                newton = np.linalg.lstsq(W, -e, rcond=None)[0]  # undamped Gauss-Newton
+                # The same QP with the least damping the loop allows (no step when it finds none).
+                undamped = super().step(self.params.lm_min_damping)
+                undamped = np.zeros_like(velocity) if undamped is None else undamped
+                decrease = [float(e @ e - m @ m) for m in (e + W @ velocity, e + W @ unlimited, e + W @ newton,
+                                                          e + W @ undamped)]
+                state = self.contact_task.state(configuration)
+                self._pending = (self.scores()[0], self.parked_cost(), decrease, velocity / self.box,
+                                 state["index"].copy(), state["column"].copy())
+            return velocity
+
+        def scores(self):
+            found = super().scores()
+            pending, self._pending = self._pending, None
+            if pending is not None and found[0] < pending[0]:
+                before, parked, predicted, unit_step, index, column = pending
+                after = self.contact_task.state(self.configuration)
+                _, mine, theirs = np.intersect1d(index, after["index"], assume_unique=True, return_indices=True)
+                changed = float(np.mean(column[mine] != after["column"][theirs])) if mine.size else 0.0
+                self.records.append((self.descents, before - parked, predicted, before - found[0], unit_step,
+                                     changed, before))
+            return found
+
+    return Recording
+
+
+def step_stats(records: list[tuple], results: list, cpu_s: float, iteration_limit: int) -> dict:
+    """The medians and shares of one variant's recorded steps and its results."""
+    descent = np.array([r[0] for r in records])
+    before = np.array([r[1] for r in records])
+    predicted, unlimited, newton, undamped = np.array([r[2] for r in records]).T
+    actual = np.array([r[3] for r in records])
+    unit = np.array([r[4] for r in records])
+    total_before = np.array([r[6] for r in records])
+    same_descent = descent[1:] == descent[:-1]
+    # The gap to where each descent's accepted steps end; a descent's last step closes its
+    # whole gap, so those steps are left out of the share.
+    end = {d: (total_before[descent == d] - actual[descent == d]).min() for d in np.unique(descent)}
+    gap = total_before - np.array([end[d] for d in descent])
+    not_last = np.append(same_descent, False)
+    cosine = (np.einsum("ij,ij->i", unit[1:], unit[:-1])
+              / np.linalg.norm(unit[1:], axis=1) / np.linalg.norm(unit[:-1], axis=1))[same_descent]
+    iterations = np.array([r.iterations for r in results])
+    return {"grasps": len(results), "solves": float(iterations.mean()),
+            "at_limit": float(np.mean(iterations >= iteration_limit)), "rate": len(results) / cpu_s,
+            "median_l": float(np.median([r.residual for r in results])), "steps": len(records),
+            "predicted": float(np.median(predicted / before)), "unlimited": float(np.median(unlimited / before)),
+            "newton": float(np.median(newton / before)), "undamped": float(np.median(undamped / before)), "actual": float(np.median(actual / before)),
+            "of_gap": float(np.median(actual[not_last] / gap[not_last])),
+            "ratio": float(np.median(actual / predicted)),
+            "at_box": float(np.mean(np.any(np.abs(unit) >= 0.999, axis=1))), "cosine": float(np.median(cosine)),
+            "changed": float(np.median([r[5] for r in records]))}
+
+
+def main() -> None:
+    from pipeline.contact import build_contact_map
+    from pipeline.hands import load_hand
+    from pipeline.objects import PreparedObject, prepare_object
+    from pipeline.optimize import GraspOptimizer, grasp_qpos
+    from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
+    from pipeline.sample import sample_grasps
+    from pipeline.tasks import ContactPoints, HandGeometry
+    from pipeline.threads import one_blas_thread
+
+    hand = load_hand(HAND)
+    params = OptimizeParams()
+    variants = {
+        "stage defaults": params,
+        f"trust region x{TRUST_SCALE:g}": dataclasses.replace(
+            params, step_translation_m=TRUST_SCALE * params.step_translation_m,
+            step_rotation_rad=TRUST_SCALE * params.step_rotation_rad, step_joint_rad=TRUST_SCALE * params.step_joint_rad),
+        "no non-penetration rows": dataclasses.replace(params, penetration_limit=False),
+    }
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
+        obj = PreparedObject.load(tmp / "prepare")
+        sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
+                                            max_approach_points=APPROACH_POINTS)
+        qpos = grasp_qpos(hand, sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0))
+        stats: dict[tuple[str, str], dict] = {}
+        with one_blas_thread():
+            for intent in FULL_SIZE_INTENTS:
+                contact_map = build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
+                                                spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+                for label, variant in variants.items():
+                    geometry = HandGeometry.from_hand(hand, variant)
+                    contact = ContactPoints.select(contact_map, variant, 0)
+                    plain = GraspOptimizer(geometry, contact, obj.sdf, variant)
+                    plain.optimize(qpos[0])  # compiled kernels and caches warm
+                    start = cpu_seconds()
+                    results = [plain.optimize(q) for q in qpos]
+                    cpu_s = cpu_seconds() - start
+                    recorder = recording_optimizer(GraspOptimizer)(geometry, contact, obj.sdf, variant)
+                    recorded = [recorder.optimize(q) for q in qpos]
+                    if [r.residual for r in recorded] != [r.residual for r in results]:
+                        raise RuntimeError(f"{label}, {intent}: the recording changed the descents")
+                    stats[label, intent] = step_stats(recorder.records, results, cpu_s, variant.max_iterations)
+    rows = [[label, intent, st["grasps"], st["solves"], f"{100 * st['at_limit']:.0f} %", st["rate"], st["median_l"],
+             st["steps"], st["newton"], st["unlimited"], st["undamped"], st["predicted"], st["actual"], st["ratio"], st["of_gap"],
+             f"{100 * st['at_box']:.0f} %", st["cosine"], f"{100 * st['changed']:.1f} %"]
+            for (label, intent), st in stats.items()]
+    stage, larger, free = variants
+
+    def share(value: float) -> str:
+        return f"{100 * value:.1f} %"
+
+    reading = "\n".join(
+        f"- {intent}: the undamped Gauss-Newton model would lower the reducible L by "
+        f"{share(stats[stage, intent]['newton'])} a step (medians), the damped one without the limits by "
+        f"{share(stats[stage, intent]['unlimited'])}, the QP with its limits at the least damping by "
+        f"{share(stats[stage, intent]['undamped'])}, the step taken by {share(stats[stage, intent]['predicted'])}; "
+        f"L fell by {share(stats[stage, intent]['actual'])} (actual / model {stats[stage, intent]['ratio']:.2f}), "
+        f"closing {share(stats[stage, intent]['of_gap'])} of the gap to the descent's end. The limited, least-damped "
+        f"share is {share(stats[larger, intent]['undamped'])} with the box twice as large "
+        f"({stats[larger, intent]['solves']:.1f} QP solves a grasp against {stats[stage, intent]['solves']:.1f}) "
+        f"and {share(stats[free, intent]['undamped'])} without the rows."
+        for intent in FULL_SIZE_INTENTS)
+    header = ["variant", "intent", "grasps", "mean QP solves", "descents at the iteration limit",
+              "grasps per CPU-s", "median L", "steps that lowered L", "Gauss-Newton model decrease / reducible L",
+              "damped, no limits: model decrease / reducible L",
+              "least damping, with the limits: model decrease / reducible L", "step taken: model decrease / reducible L",
+              "actual decrease / reducible L", "actual / model (step taken)", "actual / gap to the descent's end",
+              "steps with dq at the box", "median cosine to the previous step", "median share of nearest parts changed"]
+    body = f"""
+Object `{OBJECT}`, hand `{HAND}`, every grasp ({len(qpos)}) of the D that `bench_optimize`
+samples ({APPROACH_POINTS} approach points), one warm optimizer per row, one BLAS thread.
+Total {time.perf_counter() - started:.0f} s.
+
+Per step that lowers the frozen L (the objective each step's model linearizes), medians
+over the steps. The *model decrease* of a step dq is ``|e|^2 - |e + W dq|^2``, with the
+tasks' stacked weighted residual e and Jacobian W at the point, for four steps: the
+undamped Gauss-Newton one (least squares, nothing else), the damped one without the QP's
+limits, the QP's with its limits (joint range, the trust region's box, the non-penetration
+rows) at the least damping the loop allows (`OptimizeParams.lm_min_damping`), and the step
+taken (the loop's damping, the limits). Decreases are shares of the L a step can lower (L
+less the constant of the attractive points parked beyond reach,
+`GraspOptimizer.parked_cost`, as the stopping test counts it). *Gap to the descent's end*:
+the step's actual decrease over L before it less the L where the descent's last accepted
+step ends (each descent's last step left out: it closes the whole gap). *At the box*: some
+component of dq lies on the trust region's bound (`tasks.StepLimit`:
+{params.step_translation_m * 1e3:g} mm, {params.step_rotation_rad:g} rad and {params.step_joint_rad:g} rad
+per step by default). *Cosine*: between the step and the previous one of the same descent,
+both in units of the box. *Nearest parts changed*: among the contact points within reach of
+the hand before and after the step, the share whose nearest part is another one after it.
+The recorded descents end where the plain, timed ones do (same residuals, checked).
+
+{markdown_table(header, rows)}
+
+In this run:
+{reading}
+
+How to read it: an actual / model ratio near 1 says the linear model holds over the step,
+so a step is small because of what bounds it, not because the model is wrong. The four
+model decreases split what bounds it: from the Gauss-Newton step, the damping alone
+(second) against the limits alone (third), and both (the step taken). The variants split
+the limits: a box twice as large, and no non-penetration rows. Without the rows the
+descent is not the stage's: steps that push the hand deeper than the 2 mm bound are
+refused instead, the damping grows, and it ends at a several times higher L (table), so
+that row says what the rows cost a step, not how fast the stage could be. A step that
+closes a share s of the gap leaves (1 - s)^k of it after k steps: a descent converges
+linearly, at a rate the limits set.
+"""
+    print(write_report("optimize_steps", "optimize: what sets the length of a descent", body))
+
+
+if __name__ == "__main__":
+    main()
