@@ -23,7 +23,7 @@ from pipeline.grasps import GraspSet
 from pipeline.hands import bundled_hands, load_hand
 from pipeline.objects import PreparedObject, bundled_mesh, prepare_object
 from pipeline.params import PrepareParams, SampleParams
-from pipeline.sample import (GridQuery, GraspSampler, HandKinematics, HandPoints, SurfaceCharts,
+from pipeline.sample import (_CELL_CORNERS, GridQuery, GraspSampler, HandKinematics, HandPoints, SurfaceCharts,
                              coverage_fraction, mesh_lattice_points, palm_centres,
                              primitive_surface_points, sample_grasps, sample_surface)
 
@@ -228,28 +228,40 @@ def test_proven_distance_never_passes_a_point_the_grid_overestimates(prepared):
     """Interpolated distances can exceed the truth (near convex edges); a penetration proof
     that settled cells on them could pass a hand deeper than the bound. ``proven_distance``
     returns, for every point, the exact distance or a value whose point provably reaches
-    the asked distance."""
+    the asked distance: for any ask where the point's cell corners hold exact distances
+    (the nodes within 3 cells of the surface), and for the check's own asks everywhere."""
     grid = GridQuery(prepared.sdf)
     rng = np.random.default_rng(4)
-    surface = prepared.mesh.sample(50_000)
+    surface = prepared.mesh.sample(50_000, seed=4)
     directions = rng.normal(size=surface.shape)
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     points = surface + directions * rng.uniform(0.0, 4 * grid.spacing, size=(len(surface), 1))
     interpolated = grid.distance(points, far=1.0, exact_band=False)
     exact = prepared.sdf.exact.query(points)[0]
+    # Farther out the nodes hold upper bounds (pipeline.sdf.grid_signed_distance), which the
+    # Lipschitz bound does not cover; the check never asks that close to such a distance.
+    corners = np.floor((points - grid.origin) / grid.spacing).astype(int)[:, None] + _CELL_CORNERS.astype(int)
+    nodes, node_of = np.unique(corners.reshape(-1, 3), axis=0, return_inverse=True)
+    node_exact = prepared.sdf.exact.query(grid.origin + nodes * grid.spacing)[0]
+    exact_node = np.abs(grid.values[tuple(nodes.T)] - node_exact) <= 1e-6  # float32 rounding
+    exact_cell = exact_node[node_of.reshape(-1, 8)].all(axis=1)
+    assert exact_cell.mean() > 0.5 and not exact_cell.all()
     # Ask each point for a little less than its interpolated distance: where the grid
     # overestimates by more, the grid alone would wrongly prove it.
     need = interpolated - 0.0002
     fooled = (interpolated >= need) & (exact < need)
-    assert fooled.sum() >= 10, "no overestimated point: the case tests nothing"
+    assert fooled[exact_cell].sum() >= 10, "no overestimated point: the case tests nothing"
     reported, proven = grid.proven_distance(points, need, far=1.0)
     np.testing.assert_array_equal(reported, grid.distance(points, far=1.0))
     measured = proven == exact
-    assert np.all(measured | (exact >= need))
-    assert np.all(measured[fooled])
-    # The check's own ask (cell radius minus the bound, ~1.4 mm) is proven from the grid
-    # alone a cell beyond the exact band: the proof does not fall back on exact queries.
-    checked = grid.proven_distance(points, np.full(len(points), 0.0014), far=1.0)[1]
+    assert np.all((measured | (exact >= need))[exact_cell])
+    assert np.all(measured[fooled & exact_cell])
+    # The check's own ask (cell radius minus the bound, ~1.4 mm; at most ~1.5 for the bundled
+    # hands) holds for every point, and a cell beyond the exact band it is proven from the
+    # grid alone: the proof does not fall back on exact queries there.
+    ask = np.full(len(points), 0.0015)
+    checked = grid.proven_distance(points, ask, far=1.0)[1]
+    assert np.all((checked == exact) | (exact >= ask))
     beyond = interpolated > 2 * grid.spacing
     assert beyond.sum() > 1000 and np.array_equal(checked[beyond], interpolated[beyond])
 
