@@ -35,22 +35,40 @@ TRUST_SCALE = 2.0
 """The larger trust region's factor on all three of its bounds."""
 
 
-def recording_optimizer(base: type) -> type:
-    """A subclass of ``base`` (``pipeline.optimize.GraspOptimizer``) that records every step
-    that lowers the frozen L in ``records``: (descent, L before less the parked points'
-    constant, the model's decrease for [the step taken, the same damped step without the box
-    and the rows, the undamped Gauss-Newton step, the step with the limits and the least
-    damping], actual decrease, dq in units of the box
-    (nv,), share of nearest parts changed, L before)."""
+@dataclasses.dataclass(frozen=True)
+class StepRecord:
+    """One step that lowered the frozen L."""
+
+    descent: int
+    """Which descent (``_levenberg_marquardt`` call) of the optimizer it belongs to."""
+    before: float
+    """Frozen L before the step."""
+    parked: float
+    """The parked attractive points' constant in it (``GraspOptimizer.parked_cost``)."""
+    model: tuple[float, float, float, float]
+    """The linear model's decrease for the step taken, the same damped step without the QP's
+    limits, the undamped Gauss-Newton step, and the QP's step at the least damping."""
+    actual: float
+    """The decrease of the frozen L."""
+    unit_step: np.ndarray
+    """(nv,) the step in units of the trust region's box."""
+    changed: float
+    """Share of the contact points in reach before and after whose nearest part changed."""
+
+
+def recording_optimizer() -> type:
+    """A subclass of ``pipeline.optimize.GraspOptimizer`` that appends a :class:`StepRecord`
+    to ``records`` for every step that lowers the frozen L, and otherwise optimizes alike."""
+    from pipeline.optimize import GraspOptimizer
     from pipeline.tasks import StepLimit
 
-    class Recording(base):
+    class Recording(GraspOptimizer):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             self.box = next(limit.bound for limit in self.limits if isinstance(limit, StepLimit))
-            self.records: list[tuple] = []
+            self.records: list[StepRecord] = []
             self.descents = 0
-            self._pending: tuple | None = None
+            self._pending: dict | None = None
 
         def _levenberg_marquardt(self, qpos, certify_steps=False):
             self.descents += 1
@@ -59,65 +77,67 @@ def recording_optimizer(base: type) -> type:
         def step(self, damping):
             velocity = super().step(damping)
             if velocity is not None:
-                configuration = self.configuration
-                residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
-                W = np.vstack([r[0] for r in residuals])
-                e = -np.concatenate([r[1] for r in residuals])
+                W, e, task_diagonal = self.stacked_residual()
                 H = W.T @ W
-                H.flat[:: len(H) + 1] += damping + sum(r[2] for r in residuals)
+                H.flat[:: len(H) + 1] += damping + task_diagonal
                 unlimited = -np.linalg.solve(H, W.T @ e)  # the same damped model, no box or rows
                 newton = np.linalg.lstsq(W, -e, rcond=None)[0]  # undamped Gauss-Newton
                 # The same QP with the least damping the loop allows (no step when it finds none).
                 undamped = super().step(self.params.lm_min_damping)
                 undamped = np.zeros_like(velocity) if undamped is None else undamped
-                decrease = [float(e @ e - m @ m) for m in (e + W @ velocity, e + W @ unlimited, e + W @ newton,
-                                                          e + W @ undamped)]
-                state = self.contact_task.state(configuration)
-                self._pending = (self.scores()[0], self.parked_cost(), decrease, velocity / self.box,
-                                 state["index"].copy(), state["column"].copy())
+                model = tuple(float(e @ e - m @ m) for m in (e + W @ velocity, e + W @ unlimited, e + W @ newton,
+                                                              e + W @ undamped))
+                state = self.contact_task.state(self.configuration)
+                self._pending = {"before": self.scores()[0], "parked": self.parked_cost(), "model": model,
+                                 "unit_step": velocity / self.box, "index": state["index"].copy(),
+                                 "column": state["column"].copy()}
             return velocity
 
         def scores(self):
             found = super().scores()
             pending, self._pending = self._pending, None
-            if pending is not None and found[0] < pending[0]:
-                before, parked, predicted, unit_step, index, column = pending
+            if pending is not None and found[0] < pending["before"]:
                 after = self.contact_task.state(self.configuration)
-                _, mine, theirs = np.intersect1d(index, after["index"], assume_unique=True, return_indices=True)
-                changed = float(np.mean(column[mine] != after["column"][theirs])) if mine.size else 0.0
-                self.records.append((self.descents, before - parked, predicted, before - found[0], unit_step,
-                                     changed, before))
+                _, mine, theirs = np.intersect1d(pending["index"], after["index"], assume_unique=True,
+                                                 return_indices=True)
+                changed = float(np.mean(pending["column"][mine] != after["column"][theirs])) if mine.size else 0.0
+                self.records.append(StepRecord(self.descents, pending["before"], pending["parked"], pending["model"],
+                                               pending["before"] - found[0], pending["unit_step"], changed))
             return found
 
     return Recording
 
 
-def step_stats(records: list[tuple], results: list, cpu_s: float, iteration_limit: int) -> dict:
+def step_stats(records: list[StepRecord], results: list, cpu_s: float, iteration_limit: int) -> dict:
     """The medians and shares of one variant's recorded steps and its results."""
-    descent = np.array([r[0] for r in records])
-    before = np.array([r[1] for r in records])
-    predicted, unlimited, newton, undamped = np.array([r[2] for r in records]).T
-    actual = np.array([r[3] for r in records])
-    unit = np.array([r[4] for r in records])
-    total_before = np.array([r[6] for r in records])
+    descent = np.array([r.descent for r in records])
+    before = np.array([r.before for r in records])
+    reducible = before - np.array([r.parked for r in records])
+    predicted, unlimited, newton, undamped = np.array([r.model for r in records]).T
+    actual = np.array([r.actual for r in records])
+    unit = np.array([r.unit_step for r in records])
     same_descent = descent[1:] == descent[:-1]
     # The gap to where each descent's accepted steps end; a descent's last step closes its
     # whole gap, so those steps are left out of the share.
-    end = {d: (total_before[descent == d] - actual[descent == d]).min() for d in np.unique(descent)}
-    gap = total_before - np.array([end[d] for d in descent])
+    end = {d: (before[descent == d] - actual[descent == d]).min() for d in np.unique(descent)}
+    gap = before - np.array([end[d] for d in descent])
     not_last = np.append(same_descent, False)
     cosine = (np.einsum("ij,ij->i", unit[1:], unit[:-1])
               / np.linalg.norm(unit[1:], axis=1) / np.linalg.norm(unit[:-1], axis=1))[same_descent]
     iterations = np.array([r.iterations for r in results])
+
+    def median_share(decrease: np.ndarray) -> float:
+        return float(np.median(decrease / reducible))
+
     return {"grasps": len(results), "solves": float(iterations.mean()),
             "at_limit": float(np.mean(iterations >= iteration_limit)), "rate": len(results) / cpu_s,
             "median_l": float(np.median([r.residual for r in results])), "steps": len(records),
-            "predicted": float(np.median(predicted / before)), "unlimited": float(np.median(unlimited / before)),
-            "newton": float(np.median(newton / before)), "undamped": float(np.median(undamped / before)), "actual": float(np.median(actual / before)),
+            "predicted": median_share(predicted), "unlimited": median_share(unlimited),
+            "newton": median_share(newton), "undamped": median_share(undamped), "actual": median_share(actual),
             "of_gap": float(np.median(actual[not_last] / gap[not_last])),
             "ratio": float(np.median(actual / predicted)),
             "at_box": float(np.mean(np.any(np.abs(unit) >= 0.999, axis=1))), "cosine": float(np.median(cosine)),
-            "changed": float(np.median([r[5] for r in records]))}
+            "changed": float(np.median([r.changed for r in records]))}
 
 
 def main() -> None:
@@ -160,7 +180,7 @@ def main() -> None:
                     start = cpu_seconds()
                     results = [plain.optimize(q) for q in qpos]
                     cpu_s = cpu_seconds() - start
-                    recorder = recording_optimizer(GraspOptimizer)(geometry, contact, obj.sdf, variant)
+                    recorder = recording_optimizer()(geometry, contact, obj.sdf, variant)
                     recorded = [recorder.optimize(q) for q in qpos]
                     if [r.residual for r in recorded] != [r.residual for r in results]:
                         raise RuntimeError(f"{label}, {intent}: the recording changed the descents")

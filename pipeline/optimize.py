@@ -277,8 +277,8 @@ class GraspOptimizer:
         """The LM step (nv,) at the current q: ``mink.solve_ik``'s QP and answer, or None
         where the solver finds none.
 
-        With daqp the QP is assembled here as ``mink.build_ik`` assembles it (the tasks'
-        stacked weighted Jacobians W and residuals e: H = W^T W + damping I, c = -e^T W; the
+        With daqp the QP is assembled here as ``mink.build_ik`` assembles it (W and e of
+        :meth:`stacked_residual`: H = W^T W + damping I, c = e^T W; the
         limits' inequality rows and the constraints' equality rows in mink's order) and
         handed to daqp as qpsolvers hands it over: the same problem and the same step
         (tests/test_optimize.py), without the generic layers' per-call cost. For a coupled
@@ -293,14 +293,13 @@ class GraspOptimizer:
             except mink.NoSolutionFound:
                 return None
         couplings = self._couplings
-        residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
-        W = np.vstack([r[0] for r in residuals])
+        W, e, task_diagonal = self.stacked_residual()
         if couplings is not None:
             W = W @ couplings.basis
         n = W.shape[1]
         H = W.T @ W
-        c = -(np.concatenate([r[1] for r in residuals]) @ W)
-        diagonal = damping + sum(r[2] for r in residuals)
+        c = e @ W
+        diagonal = damping + task_diagonal
         if couplings is None:
             H.flat[:: n + 1] += diagonal
         else:
@@ -328,6 +327,15 @@ class GraspOptimizer:
         if exitflag <= 0:
             return None
         return np.asarray(x) if couplings is None else couplings.basis @ np.asarray(x)
+
+    def stacked_residual(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The least-squares part of the step's QP at the current q: the tasks' stacked
+        weighted Jacobian W (rows, nv), their stacked weighted residual e (rows,), whose
+        linear model after a step dq is ``e + W dq``, and the sum of the tasks' own diagonal
+        terms added to ``W^T W``."""
+        residuals = [task.compute_qp_residual(self.configuration) for task in self.tasks]
+        return (np.vstack([r[0] for r in residuals]), -np.concatenate([r[1] for r in residuals]),
+                sum(r[2] for r in residuals))
 
     def scores(self) -> tuple[float, float, float]:
         """(:meth:`objective`, :meth:`true_objective`, :meth:`penetration_mm`) at the current
