@@ -11,8 +11,9 @@ surfaces), the grasps deeper than 1.4 mm there again at 100 per cm^2
 (``bench_optimize.recheck_deepest``) and the deepest of them at 400 per cm^2; and counted
 where the stage's certificate proves them within 2 mm (``penetration_certified``).
 
-Writes reports/benchmarks/optimize_sweep.md (49 min on 2 cores at d18d943, part of it beside
-a CI run; a sweep of ``make bench``, left out of ``make bench-quick``).
+Writes reports/benchmarks/optimize_sweep.md (19 min on 2 cores at 1e68b90 on a fast, quiet
+machine, 49 min at d18d943 on a slower one beside a CI run; a sweep of ``make bench``, left out
+of ``make bench-quick``).
 
 Run: ``.venv/bin/python -m benchmarks.bench_optimize_sweep [--every N] [--objects a,b] [--hands a,b]``
 """
