@@ -73,7 +73,7 @@ def main() -> None:
     params = OptimizeParams()
     started, load_start = time.perf_counter(), os.getloadavg()
     rows, totals = [], {"grasps": 0, "deep": 0, "finer_deep": 0, "max": 0.0, "least_decrease": 1.0,
-                        "uncertified": 0}
+                        "least_decrease_in_reach": 1.0, "uncertified": 0, "out_of_reach": 0}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in objects:
@@ -106,9 +106,13 @@ def main() -> None:
                                                         samples_per_cm2=FINEST_SAMPLES_PER_CM2)[0])
                     scores = result.scores
                     uncertified = int(np.count_nonzero(scores["penetration_certified"] == 0.0))
-                    decreased = float(np.mean(scores["l_grasp"] < scores["l_grasp_initial"]))
+                    lowered = scores["l_grasp"] < scores["l_grasp_initial"]
+                    decreased = float(np.mean(lowered))
+                    reaching = scores["reached_initial"] > 0
+                    decreased_in_reach = float(np.mean(lowered[reaching])) if reaching.any() else float("nan")
                     rows.append([name, label, intent, f"{len(D)} of {len(full_D)}", seconds, len(D) / seconds,
-                                 f"{100 * decreased:.1f} %", float(np.median(scores["residual"])),
+                                 f"{100 * decreased:.1f} %", int(np.count_nonzero(~reaching)),
+                                 f"{100 * decreased_in_reach:.1f} %", float(np.median(scores["residual"])),
                                  float(np.mean(scores["iterations"])), float(scores["penetration_mm"].max()),
                                  f"{np.median(dense):.2f} / {dense.max():.2f}", int(np.count_nonzero(dense > 2.0)),
                                  recheck_cell(finer), finest, f"{len(D) - uncertified} of {len(D)}"])
@@ -118,9 +122,12 @@ def main() -> None:
                     totals["max"] = max(totals["max"], float(dense.max()), float(finer.max(initial=0.0)), finest)
                     totals["uncertified"] += uncertified
                     totals["least_decrease"] = min(totals["least_decrease"], decreased)
+                    totals["least_decrease_in_reach"] = min(totals["least_decrease_in_reach"], decreased_in_reach)
+                    totals["out_of_reach"] += int(np.count_nonzero(~reaching))
                     print(rows[-1], flush=True)
     end_load = os.getloadavg()
-    header = ["object", "hand", "intent", "grasps (of D)", "seconds", "grasps/s", "L_grasp decreased", "median L",
+    header = ["object", "hand", "intent", "grasps (of D)", "seconds", "grasps/s", "L_grasp decreased",
+              "starts out of reach", "L_grasp decreased, starts in reach", "median L",
               "mean iterations", "max penetration mm (optimizer)", "dense depth mm: median / max",
               "dense depth > 2 mm", f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm",
               "deepest of them at 0.5 mm", "proven within 2 mm (certificate)"]
@@ -141,14 +148,20 @@ edge included (`pipeline.optimize.dense_penetration_mm`), and the grasps deeper 
 rims and object edges lie where the optimizer's own samples do), and the deepest grasp of each
 item once more at {FINEST_SAMPLES_PER_CM2:g} per cm^2 (0.5 mm apart). None of these measures is a proof;
 the stage's certificate (`pipeline.optimize.PenetrationCertificate`) is one, and a descent it
-cannot prove is run again under it. The rates are of a small
+cannot prove is run again under it. A start *out of reach* has no attractive point within the
+hand's attraction distance (the paper's 2 cm, Allegro's 5 cm) of any part
+(`reached_initial` = 0): its attraction is the parked constant, which no step changes, and its
+L_grasp can fall only by repulsion, while the thumb and intersection terms move the hand.
+The rates are of a small
 D (start-up included) and only compare within this table; `optimize.md` measures the
 throughput goal at full size.
 
 - Grasps: {totals["grasps"]}; deeper than 2 mm on the dense measure: {totals["deep"]}, on the 1 mm
   recheck: {totals["finer_deep"]}; deepest of any measure {totals["max"]:.2f} mm (goal: at most 2 mm);
   not proven within 2 mm by the certificate: {totals["uncertified"]}.
-- L_grasp decreased on at least {100 * totals["least_decrease"]:.1f} % of every item's grasps (goal: >= 95 %).
+- L_grasp decreased on at least {100 * totals["least_decrease"]:.1f} % of every item's grasps (goal: >= 95 %);
+  {totals["out_of_reach"]} of the {totals["grasps"]} starts are out of the map's reach, and on those in reach it
+  decreased on at least {100 * totals["least_decrease_in_reach"]:.1f} % of every item's.
 
 {markdown_table(header, rows)}
 """

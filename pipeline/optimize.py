@@ -108,6 +108,9 @@ class GraspResult:
         residual: final L (all terms).
         l_grasp: final L_grasp (contact terms only).
         l_grasp_initial: L_grasp of the input grasp.
+        reached_initial: attractive points within the attraction distance of a hand part
+            at the input grasp; with none, attraction is a constant there and L_grasp can
+            fall only by repulsion (the paper's reach leaves the map out of sight).
         iterations: QP solves used (accepted and rejected steps).
         penetration_mm: deepest hand-object penetration at the end, millimetres.
         converged: True if it stopped on the tolerance, False on the iteration limit.
@@ -119,10 +122,17 @@ class GraspResult:
     residual: float
     l_grasp: float
     l_grasp_initial: float
+    reached_initial: int
     iterations: int
     penetration_mm: float
     converged: bool
     penetration_certified: bool | None = None
+
+
+def _initial_of(result: GraspResult) -> dict[str, Any]:
+    """The fields of ``result`` that describe its start: a result that continues another
+    descent (after the drive-out, a certified rerun, restarts) reports the first start's."""
+    return {"l_grasp_initial": result.l_grasp_initial, "reached_initial": result.reached_initial}
 
 
 class PenetrationCertificate:
@@ -402,7 +412,7 @@ class GraspOptimizer:
         if len(results) == 1:
             return best
         return dataclasses.replace(best, iterations=sum(r.iterations for r in results),
-                                   l_grasp_initial=results[0].l_grasp_initial)
+                                   **_initial_of(results[0]))
 
     def map_fit(self, qpos: np.ndarray) -> tuple[int, float]:
         """How far the grasp ``qpos`` (nq,) is from reproducing the contact map as a
@@ -451,7 +461,7 @@ class GraspOptimizer:
                 _, out = self._drive_out._descend(qpos)
                 result = self._levenberg_marquardt(out.qpos)
                 return out.qpos, dataclasses.replace(result, iterations=out.iterations + result.iterations,
-                                                     l_grasp_initial=out.l_grasp_initial)
+                                                     **_initial_of(out))
         return qpos, self._levenberg_marquardt(qpos)
 
     def _certified(self, descents: list[tuple[np.ndarray, GraspResult]]) -> list[GraspResult]:
@@ -472,7 +482,7 @@ class GraspOptimizer:
                 if certificate.holds(start):
                     again = self._levenberg_marquardt(start, certify_steps=True)
                     result = dataclasses.replace(again, iterations=result.iterations + again.iterations,
-                                                 l_grasp_initial=result.l_grasp_initial)
+                                                 **_initial_of(result))
                     ok = certificate.holds(result.qpos)
             checked.append(dataclasses.replace(result, penetration_certified=bool(ok)))
         return checked
@@ -484,6 +494,7 @@ class GraspOptimizer:
         self._set_exact_sdf(not params.grid_sdf_in_iterations)
         self._unfreeze()
         l_grasp_initial = self.contact_task.l_grasp(configuration)
+        reached_initial = self.contact_task.attractive_reached(configuration)
         self._freeze()
         value = self.objective()
         reducible = value - self.parked_cost()
@@ -531,6 +542,7 @@ class GraspOptimizer:
         return GraspResult(
             qpos=configuration.q.copy(), residual=self.objective(),
             l_grasp=self.contact_task.l_grasp(configuration), l_grasp_initial=l_grasp_initial,
+            reached_initial=reached_initial,
             iterations=iterations, penetration_mm=self.penetration_mm(), converged=converged)
 
     def _freeze(self) -> None:
@@ -936,7 +948,8 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
 
     Returns:
         The optimized set (also written), with scores ``residual``, ``l_grasp``,
-        ``l_grasp_initial``, ``iterations``, ``penetration_mm``, ``converged``,
+        ``l_grasp_initial``, ``reached_initial`` (attractive points within reach of the
+        input grasp), ``iterations``, ``penetration_mm``, ``converged``,
         ``penetration_certified`` (1 where :class:`PenetrationCertificate` proves the
         depth bound; with ``certify_penetration``) and the input's ``contact_energy`` (and
         other input scores) carried over.
@@ -964,6 +977,7 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
         "residual": np.array([r.residual for r in results]),
         "l_grasp": np.array([r.l_grasp for r in results]),
         "l_grasp_initial": np.array([r.l_grasp_initial for r in results]),
+        "reached_initial": np.array([r.reached_initial for r in results], dtype=float),
         "iterations": np.array([r.iterations for r in results], dtype=float),
         "penetration_mm": np.array([r.penetration_mm for r in results]),
         "converged": np.array([r.converged for r in results], dtype=float),
@@ -978,12 +992,15 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
     optimized.save(out_dir / GRASPS_FILE)
     elapsed = time.perf_counter() - started
     decreased = scores["l_grasp"] < scores["l_grasp_initial"]
+    reaching = scores["reached_initial"] > 0
     write_json(out_dir / SUMMARY_FILE, {
         "grasps": len(optimized), "workers": workers, "seconds": elapsed,
         "grasps_per_second": len(optimized) / elapsed,
         "attractive_points": int(contact.attractive.sum()),
         "repulsive_points": int((~contact.attractive).sum()),
         "l_grasp_decreased_fraction": float(decreased.mean()),
+        "starts_out_of_reach": int(np.count_nonzero(~reaching)),
+        "l_grasp_decreased_fraction_in_reach": float(decreased[reaching].mean()) if reaching.any() else None,
         "median_iterations": float(np.median(scores["iterations"])),
         "max_penetration_mm": float(scores["penetration_mm"].max()),
         "penetration_uncertified": (int(np.count_nonzero(scores["penetration_certified"] == 0.0))

@@ -869,7 +869,7 @@ class ContactTask(_ResidualTask):
             parked = self.n_attractive - reached
             return {
                 "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": ~attractive,
-                "true_gate": true_gate, "pulling": pulling, "attract": attract,
+                "true_gate": true_gate, "pulling": pulling, "attract": attract, "reached": int(reached),
                 "constant": float(self.sqrt_w_a**2 * parked * d_park**2),
                 "true_value": float(self.sqrt_w_a**2 * (attract_sq + parked * d_park**2) + self.sqrt_w_r**2 * push_sq)}
         true_gate = self._gates(index, dist, grad, attractive)
@@ -890,6 +890,7 @@ class ContactTask(_ResidualTask):
         return {
             "index": index, "dist": dist, "column": column, "grad": grad, "repulsive": repulsive,
             "true_gate": true_gate, "pulling": pulling, "attract": attract,
+            "reached": int(np.count_nonzero(reached)),
             "constant": float(self.sqrt_w_a**2 * parked * d_park**2), "true_value": true_value}
 
     def _evaluate(self, configuration):
@@ -900,7 +901,7 @@ class ContactTask(_ResidualTask):
             sel, error, sign = kernels.contact_residuals(
                 pulling, geometry["attract"], gate, geometry["repulsive"], dist, self.sqrt_w_a, self.sqrt_w_r,
                 self.params.repulse_distance_m)
-            return {"error": error, "constant": geometry["constant"],
+            return {"error": error, "constant": geometry["constant"], "reached": geometry["reached"],
                     "true_value": geometry["true_value"], "index": index, "dist": dist,
                     "column": geometry["column"], "grad": geometry["grad"], "selected": sel,
                     "n_attractive": pulling.size, "sign": sign}
@@ -909,7 +910,7 @@ class ContactTask(_ResidualTask):
         scale = np.concatenate([np.full(pulling.size, self.sqrt_w_a), self.sqrt_w_r * gate[pushing]])
         value = np.concatenate([geometry["attract"], self.params.repulse_distance_m - dist[pushing]])
         error = scale * value
-        return {"error": error, "constant": geometry["constant"],
+        return {"error": error, "constant": geometry["constant"], "reached": geometry["reached"],
                 "true_value": geometry["true_value"], "index": index, "dist": dist,
                 "column": geometry["column"], "grad": geometry["grad"], "selected": sel,
                 "n_attractive": pulling.size,
@@ -977,6 +978,12 @@ class ContactTask(_ResidualTask):
         """The paper's L_grasp at this configuration (the contact terms only)."""
         return self.value(configuration)
 
+    def attractive_reached(self, configuration: mink.Configuration) -> int:
+        """Attractive points within the attraction distance of a hand part at this
+        configuration: the points L_grasp can pull. Where none is, the term's attraction is
+        its constant and only repulsion can change L_grasp."""
+        return int(self.state(configuration)["reached"])
+
 
 class SurfaceInsideTask(ContactTask):
     """The object surface inside the hand: ``sqrt(lambda_i) * SDF_k(p)`` for every
@@ -1010,7 +1017,7 @@ class SurfaceInsideTask(ContactTask):
         inside = np.flatnonzero(dist < 0.0)
         return {"error": self.sqrt_w_i * dist[inside], "constant": 0.0, "index": geometry["index"],
                 "dist": dist, "column": geometry["column"], "grad": geometry["grad"], "selected": inside,
-                "n_attractive": 0, "sign": np.full(inside.size, -self.sqrt_w_i)}
+                "n_attractive": 0, "reached": 0, "sign": np.full(inside.size, -self.sqrt_w_i)}
 
     def freeze(self, configuration):
         del configuration  # no activation gates: the term is smooth where it is on

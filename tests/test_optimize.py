@@ -126,11 +126,9 @@ def test_l_grasp_decreases_and_matches_the_reusable_function(optimized):
     starts are synthetic, 1-3 cm off the surface; the >= 95 % rate on a sampled D is
     measured by benchmarks/bench_optimize.py)."""
     result = optimized.result
-    geometry = HandGeometry.from_hand(optimized.hand, OptimizeParams())
-    # Some starts have no attractive point within reach: every term is parked at
+    # Some starts have no attractive point within reach: the attraction is parked at
     # lambda_a * d_a^2 and nothing pulls; the others must improve.
-    parked = OptimizeParams().lambda_a * geometry.attract_distance_m**2
-    engaged = result.scores["l_grasp_initial"] < parked - 1e-9
+    engaged = result.scores["reached_initial"] > 0
     decreased = result.scores["l_grasp"] < result.scores["l_grasp_initial"]
     assert engaged.sum() >= 10
     assert decreased[engaged].mean() >= 0.9
@@ -143,6 +141,33 @@ def test_l_grasp_decreases_and_matches_the_reusable_function(optimized):
     assert np.allclose(recomputed, result.scores["l_grasp"], rtol=1e-9, atol=1e-12)
     before = l_grasp(optimized.hand, optimized.contact_map, optimized.grasps, OptimizeParams(), seed=0)
     assert np.allclose(before, result.scores["l_grasp_initial"], rtol=1e-9, atol=1e-12)
+
+
+def test_reached_initial_counts_the_attractive_points_within_reach(optimized):
+    """``reached_initial`` is the number of the map's attractive points (those in use)
+    nearer than the attraction distance to some hand part at the input grasp, measured
+    against every part (no culling); a start with none has its whole attraction parked."""
+    import mujoco
+
+    from pipeline.geometry import nearest_part
+
+    params = OptimizeParams()
+    hand = optimized.hand
+    geometry = HandGeometry.from_hand(hand, params)
+    contact = ContactPoints.select(optimized.contact_map, params, 0)
+    attractive = contact.points[contact.attractive]
+    data = mujoco.MjData(geometry.model)
+    reached = []
+    for q in grasp_qpos(hand, optimized.grasps):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(geometry.model, data)
+        distance = nearest_part(geometry.model, data, geometry.geom_ids, attractive)[0]
+        reached.append(np.count_nonzero(distance < geometry.attract_distance_m))
+    assert np.array_equal(optimized.result.scores["reached_initial"], reached)
+    assert 0 < np.count_nonzero(reached) < len(reached)  # these starts have both kinds
+    parked = params.lambda_a * geometry.attract_distance_m**2
+    none = np.asarray(reached) == 0
+    assert np.all(optimized.result.scores["l_grasp_initial"][none] >= parked - 1e-12)
 
 
 def test_objective_never_increases(mug):

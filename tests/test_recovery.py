@@ -312,8 +312,8 @@ def test_map_choices_keep_the_result_that_reproduces_the_map(mug, barrett_demos)
     moved = perturb(hand, demos[0], np.random.default_rng(5), Perturbation().scaled(0.25, 0.25, 0.0))
 
     def result(qpos, residual, depth_mm):
-        return GraspResult(qpos=qpos, residual=residual, l_grasp=residual, l_grasp_initial=1.0, iterations=3,
-                           penetration_mm=depth_mm, converged=True)
+        return GraspResult(qpos=qpos, residual=residual, l_grasp=residual, l_grasp_initial=1.0, reached_initial=4,
+                           iterations=3, penetration_mm=depth_mm, converged=True)
 
     results = [result(moved, 0.01, 0.5), result(demos[0], 0.02, 0.5), result(moved, 0.001, 2.5)]
     by_residual = GraspOptimizer(geometry, contact, mug.sdf, BAND)
