@@ -3,6 +3,7 @@ the object, lower L_grasp, and do not depend on the number of worker processes."
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 from pathlib import Path
 from types import SimpleNamespace
@@ -168,6 +169,12 @@ def test_reached_initial_counts_the_attractive_points_within_reach(optimized):
     parked = params.lambda_a * geometry.attract_distance_m**2
     none = np.asarray(reached) == 0
     assert np.all(optimized.result.scores["l_grasp_initial"][none] >= parked - 1e-12)
+    # The stage's summary splits the decrease by it.
+    summary = json.loads((optimized.out / "optimize.json").read_text())
+    scores = optimized.result.scores
+    assert summary["starts_out_of_reach"] == np.count_nonzero(none)
+    lowered = scores["l_grasp"] < scores["l_grasp_initial"]
+    assert summary["l_grasp_decreased_fraction_in_reach"] == pytest.approx(lowered[~none].mean())
 
 
 def test_objective_never_increases(mug):
