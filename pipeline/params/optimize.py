@@ -209,9 +209,9 @@ class OptimizeParams:
     the wrong side of that distance. L keeps repulsive points only where a part lies
     directly above them (``tau_n``), the map's labels count every one a part comes near.
     On the recovery benchmark's bundled objects with 48 restarts (50 trials per hand,
-    barrett / allegro / human20) least L recovered 43 / 28 / 31, the labels 46 / 36 / 30
-    and the band 49 / 37 / 30 (the band was proposed from these runs); on the mug's own
-    50 trials per hand 48 / 33 / 29, 48 / 32 / 28 and 48 / 31 / 26."""
+    barrett / allegro / human20) least L recovered 42 / 34 / 28, the labels 44 / 36 / 26
+    and the band 45 / 37 / 26 (c7d8586; the band was proposed from an earlier run of it);
+    on the mug's own 50 trials per hand 47 / 33 / 28, 45 / 32 / 31 and 47 / 32 / 27."""
     label_contact_distance_m: float = 0.005
     """A contact point counts as touched by the grasp when a hand part lies within this
     distance of it (``restart_choice = "labels"`` or ``"band"``); the demo source's own
