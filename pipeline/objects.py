@@ -2,7 +2,8 @@
 
 Steps, in order: load (any format trimesh reads; several bodies are merged with a warning),
 check (empty, non-finite, implausible scale, degenerate or flat), simplify when there are
-too many faces, repair when the surface is open, decompose into convex pieces with CoACD in
+too many faces, repair when the surface is open (weld and split cracks, then close holes),
+unite separate bodies into one solid, decompose into convex pieces with CoACD in
 a child process (it may abort or run away; the convex hull stands in with a warning), then
 write the prepare folder described in docs/CONTRACTS.md. Every check runs before anything is
 written, and the files are written into a staging folder that is moved in only when complete,
@@ -42,6 +43,8 @@ MESH_FORMATS = ("obj", "stl", "ply", "off", "glb", "gltf")
 _NAME_PATTERN = re.compile(r"[A-Za-z0-9_.\-]+")
 # Below this the surface is treated as having no thickness (paper-thin or flat), metres.
 _MIN_THICKNESS_M = 1e-4
+WELD_TOLERANCE_M = 1e-6
+"""Vertices closer than this (1 um: far below any feature, far above float noise) are one."""
 
 
 # --------------------------------------------------------------------------- names, bundled
@@ -190,9 +193,6 @@ def check_mesh(mesh: trimesh.Trimesh, path: Path, params: PrepareParams) -> tupl
     components = trimesh.graph.connected_components(
         mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), engine="scipy")
     report["bodies"] = len(components)
-    if len(components) > 1:
-        warnings.append(f"{path.name}: the surface has {len(components)} separate bodies; they are "
-                        "prepared together as one object")
 
     report["simplified"] = False
     if len(mesh.faces) > params.max_faces:
@@ -203,18 +203,41 @@ def check_mesh(mesh: trimesh.Trimesh, path: Path, params: PrepareParams) -> tupl
 
     report["watertight_input"] = bool(mesh.is_watertight)
     report["repaired"] = False
+    report["boundary_vertices_welded"] = 0
+    report["crack_edges_split"] = 0
     if not mesh.is_watertight:
+        # Cracks first: a fan across a crack's loop would add a sheet where there is none.
+        welded = weld_vertices(mesh, only=np.unique(_boundary_edges(mesh.faces, len(mesh.vertices))[0]))
+        zipped = zip_cracks(mesh)
         holes = fill_holes(mesh)
         report["repaired"] = True
+        report["boundary_vertices_welded"] = welded
+        report["crack_edges_split"] = zipped
         trimesh.repair.fix_winding(mesh)
+        cracks = ", ".join(([f"{welded} boundary vertices welded"] if welded else [])
+                           + ([f"{zipped} edge(s) split at T-junctions"] if zipped else []))
+        cracks = f" (cracks: {cracks})" if cracks else ""
         if mesh.is_watertight:
-            warnings.append(f"{path.name}: the surface was not watertight; {holes} hole(s) were closed")
+            warnings.append(f"{path.name}: the surface was not watertight; {holes} hole(s) were closed{cracks}")
         else:
             warnings.append(f"{path.name}: the surface is not watertight and could not be closed "
-                            f"({holes} hole(s) filled); continuing: the SDF sign near the openings and "
-                            "the volume (taken from the convex pieces) are approximate")
+                            f"({holes} hole(s) filled{cracks and ';' + cracks[1:-1]}); continuing: the SDF "
+                            "sign near the openings and the volume (taken from the convex pieces) are approximate")
     if mesh.is_watertight and mesh.volume < 0:
         mesh.invert()  # inside-out winding: normals must point outward for the SDF sign
+    report["bodies_united"] = False
+    if len(components) > 1:
+        united = unite_bodies(mesh) if mesh.is_watertight else None
+        if united is None:
+            warnings.append(f"{path.name}: the surface has {len(components)} separate bodies; they are "
+                            "prepared together as one object (not united: where they overlap, the SDF "
+                            "sign is approximate)")
+        else:
+            overlap = float(mesh.volume - united.volume)
+            mesh = united
+            report["bodies_united"] = True
+            warnings.append(f"{path.name}: the surface has {len(components)} separate bodies; they were "
+                            f"united into one solid (they overlapped by {overlap * 1e6:.3g} cm^3)")
     report["watertight"] = bool(mesh.is_watertight)
     if mesh.is_watertight and abs(mesh.volume) < 1e-9:
         raise MeshError(f"{path}: is degenerate: its enclosed volume is {mesh.volume:.3g} m^3; export "
@@ -248,35 +271,196 @@ def _simplify(mesh: trimesh.Trimesh, path: Path, params: PrepareParams) -> trime
                     "decimate it first or raise prepare.max_faces")
 
 
-def fill_holes(mesh: trimesh.Trimesh) -> int:
-    """Closes each simple boundary loop with a fan around its centroid; returns loops closed.
+def unite_bodies(mesh: trimesh.Trimesh) -> trimesh.Trimesh | None:
+    """The boolean union (manifold3d, double precision) of a watertight surface's bodies, or
+    None where manifold3d rejects one of them.
 
-    Works in place. Boundary edges are the directed edges whose reverse is missing; the fan
-    runs against their direction so the new triangles keep the surface's winding. Loops that
-    cross themselves (a vertex with two outgoing boundary edges) are left open.
+    Bodies that overlap (ContactDB's toothpaste cap sits 0.4 cm^3 inside its tube) leave
+    surfaces inside the solid: the nearest of them gives a point inside one body and near
+    another the outside sign (up to 3 mm on the stapler). Their union has none.
     """
-    directed = mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    n = len(mesh.vertices)
-    keys = directed[:, 0] * n + directed[:, 1]
-    reverse = directed[:, 1] * n + directed[:, 0]
-    boundary = directed[~np.isin(reverse, keys)]
-    if len(boundary) == 0:
+    import manifold3d
+
+    components = trimesh.graph.connected_components(
+        mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), engine="scipy")
+    union = None
+    for faces in components:
+        body = mesh.submesh([faces], append=True)
+        solid = manifold3d.Manifold(manifold3d.Mesh64(
+            vert_properties=np.asarray(body.vertices, dtype=np.float64),
+            tri_verts=np.asarray(body.faces, dtype=np.uint32)))
+        if solid.status() != manifold3d.Error.NoError:
+            return None
+        union = solid if union is None else union + solid
+    united = union.to_mesh64()
+    # Not processed: trimesh's merge would fuse the union's vertices a few nanometres apart
+    # where the bodies cross, and open the stapler's surface again.
+    return trimesh.Trimesh(np.asarray(united.vert_properties[:, :3], dtype=np.float64),
+                           np.asarray(united.tri_verts, dtype=np.int64), process=False)
+
+
+def _boundary_edges(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """The directed edges (B, 2) whose reverse is missing, and the face (B,) of each."""
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    keys = directed[:, 0] * n_vertices + directed[:, 1]
+    reverse = directed[:, 1] * n_vertices + directed[:, 0]
+    open_edge = ~np.isin(reverse, keys)
+    return directed[open_edge], np.flatnonzero(open_edge) // 3
+
+
+def weld_vertices(mesh: trimesh.Trimesh, tolerance_m: float = WELD_TOLERANCE_M,
+                  only: np.ndarray | None = None) -> int:
+    """Joins vertices closer than ``tolerance_m`` into one (the lowest index) and drops the
+    faces that collapses; returns the vertices removed. Works in place.
+
+    The exact merge (equal to 1e-9 m) leaves vertices a few nanometres apart: the two sides
+    of ContactDB's bowl's seam are 11 nm apart in places. Only boundary vertices are welded
+    by ``prepare`` (``only``): closed bodies that touch at coincident corners (the stapler's)
+    stay apart, and their union joins them.
+
+    Args:
+        mesh: the surface.
+        tolerance_m: vertices this close are one, metres.
+        only: (K,) the vertex indices that may be welded; all where None.
+    """
+    from scipy.cluster.hierarchy import DisjointSet
+    from scipy.spatial import cKDTree
+
+    candidates = np.arange(len(mesh.vertices)) if only is None else np.asarray(only, dtype=np.int64)
+    pairs = candidates[cKDTree(mesh.vertices[candidates]).query_pairs(tolerance_m, output_type="ndarray")] \
+        if len(candidates) > 1 else np.zeros((0, 2), dtype=np.int64)
+    if len(pairs) == 0:
         return 0
-    starts, counts = np.unique(boundary[:, 0], return_counts=True)
-    ambiguous = set(starts[counts > 1].tolist())
-    following = {int(u): int(v) for u, v in boundary if u not in ambiguous}
+    groups = DisjointSet(range(len(mesh.vertices)))
+    for i, j in pairs:
+        groups.merge(int(i), int(j))
+    target = np.arange(len(mesh.vertices))
+    for group in groups.subsets():
+        if len(group) > 1:
+            target[sorted(group)] = min(group)
+    faces = target[mesh.faces]
+    kept = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+    removed = int(np.count_nonzero(target != np.arange(len(target))))
+    mesh.faces = faces[kept]
+    mesh.remove_unreferenced_vertices()
+    return removed
+
+
+def zip_cracks(mesh: trimesh.Trimesh, tolerance_m: float = WELD_TOLERANCE_M, max_passes: int = 16) -> int:
+    """Closes T-junction cracks, where two pieces of a surface meet along a curve without
+    sharing its vertices: splits every boundary edge at the boundary vertices that lie on its
+    interior, so that the two sides share vertices and edges; returns the edges split.
+
+    A crack's boundary loops enclose no area, so a fan or any other patch across them adds a
+    sheet where there is none (ContactDB's bowl is two halves whose seam is such a crack;
+    its fans reached into its cavity and gave points up to 63 mm from its surface the
+    inside sign). Works in place; each split face keeps its winding. A split that would give
+    an edge a third face is not a crack's and is left out.
+
+    Args:
+        mesh: the surface, its vertices welded (:func:`weld_vertices`).
+        tolerance_m: a vertex this close to an edge's interior lies on it, metres.
+        max_passes: a face is split along one edge per pass.
+    """
+    split = 0
+    for _ in range(max_passes):
+        vertices, faces = mesh.vertices, mesh.faces
+        edges, edge_faces = _boundary_edges(faces, len(vertices))
+        if len(edges) == 0:
+            break
+        candidates = np.unique(edges)
+        start, end = vertices[edges[:, 0]], vertices[edges[:, 1]]
+        along = end - start
+        length2 = np.einsum("ij,ij->i", along, along)
+        n = len(vertices)
+        existing = set((faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2) @ np.array([n, 1])).tolist())
+        replaced: dict[int, list[list[int]]] = {}
+        for e in np.argsort(-length2):
+            face = int(edge_faces[e])
+            if face in replaced or length2[e] <= (2 * tolerance_m) ** 2:
+                continue
+            offset = vertices[candidates] - start[e]
+            t = offset @ along[e] / length2[e]
+            gap = np.linalg.norm(offset - t[:, None] * along[e], axis=1)
+            inner = tolerance_m / np.sqrt(length2[e])
+            on = (gap <= tolerance_m) & (t > inner) & (t < 1.0 - inner)
+            if not on.any():
+                continue
+            a, b = int(edges[e, 0]), int(edges[e, 1])
+            row = faces[face].tolist()
+            c = row[(row.index(b) + 1) % 3]  # the face is (a, b, c) up to rotation
+            chain = [a, *candidates[on][np.argsort(t[on])].tolist(), b]
+            # The new directed edges: along the old edge, and to and from c.
+            added = ([u * n + v for u, v in zip(chain[:-1], chain[1:])]
+                     + [v * n + c for v in chain[1:-1]] + [c * n + v for v in chain[1:-1]])
+            if any(key in existing for key in added):
+                continue  # it would give an edge a third face: not a crack
+            existing.update(added)
+            replaced[face] = [[u, v, c] for u, v in zip(chain[:-1], chain[1:])]
+            split += 1
+        if not replaced:
+            break
+        keep = np.ones(len(faces), dtype=bool)
+        keep[list(replaced)] = False
+        mesh.faces = np.vstack([faces[keep], *[np.array(new, dtype=np.int64) for new in replaced.values()]])
+    return split
+
+
+def boundary_loops(faces: np.ndarray, n_vertices: int) -> list[list[int]]:
+    """The simple closed loops of a consistently wound surface's boundary, each in the
+    direction of its boundary edges.
+
+    Boundary edges are the directed edges whose reverse is missing. Where two holes meet at
+    one vertex (a pinch: two outgoing boundary edges there, as in three of the ContactDB
+    meshes), following the edges from it is ambiguous; the walk then closes a loop whenever
+    it comes back to a vertex already on its path, so every loop it returns is simple and
+    every boundary edge lies on exactly one. Edges left on an open chain (an in-degree and
+    out-degree that differ: an inconsistently wound surface) are in no loop.
+
+    Args:
+        faces: (F, 3) triangle vertex indices.
+        n_vertices: the number of vertices the indices refer to.
+
+    Returns:
+        The loops, each a list of vertex indices (at least 3).
+    """
+    outgoing: dict[int, list[int]] = {}
+    for u, v in _boundary_edges(faces, n_vertices)[0].tolist():
+        outgoing.setdefault(u, []).append(v)
+    loops = []
+    while outgoing:
+        path = [next(iter(outgoing))]
+        position = {path[0]: 0}
+        while path[-1] in outgoing:
+            vertex = path[-1]
+            following = outgoing[vertex].pop()
+            if not outgoing[vertex]:
+                del outgoing[vertex]
+            if following in position:
+                # Back on the path: the part from there is a simple loop; go on from there.
+                first = position[following]
+                loops.append(path[first:])
+                for dropped in path[first + 1:]:
+                    del position[dropped]
+                del path[first + 1:]
+            else:
+                position[following] = len(path)
+                path.append(following)
+    return [loop for loop in loops if len(loop) >= 3]
+
+
+def fill_holes(mesh: trimesh.Trimesh) -> int:
+    """Closes each boundary loop (:func:`boundary_loops`) with a fan around its centroid;
+    returns the loops closed.
+
+    Works in place. The fan runs against the loop's direction so the new triangles keep the
+    surface's winding. Holes that meet at a pinch vertex are closed as separate loops: before,
+    such loops were left open, and the bowl, stapler and toothpaste of ContactDB stayed open,
+    their SDF's sign wrong up to 66 mm from the bowl's surface.
+    """
+    n = len(mesh.vertices)
     new_vertices, new_faces = [], []
-    visited: set[int] = set()
-    for start in list(following):
-        if start in visited:
-            continue
-        loop, vertex = [], start
-        while vertex in following and vertex not in visited:
-            visited.add(vertex)
-            loop.append(vertex)
-            vertex = following[vertex]
-        if vertex != start or len(loop) < 3:
-            continue  # an open chain through a non-manifold vertex
+    for loop in boundary_loops(mesh.faces, n):
         centre_index = n + len(new_vertices)
         new_vertices.append(mesh.vertices[loop].mean(axis=0))
         ring = np.array(loop)
@@ -476,7 +660,9 @@ def prepare_object(mesh_path: Path, name: str, out_dir: Path, params: PreparePar
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.staging-", dir=out_dir.parent))
     try:
-        mesh.export(staging / "mesh.obj", include_normals=False, include_texture=False)
+        # Every digit: the SDF grid was built from this mesh, and a sliver's sign (sdf.py,
+        # SLIVER_HEIGHT_M) can turn on the 5 nm that trimesh's default 8 decimals round away.
+        mesh.export(staging / "mesh.obj", include_normals=False, include_texture=False, digits=18)
         (staging / "parts").mkdir()
         for i, part in enumerate(parts):
             part.export(staging / "parts" / f"part_{i:03d}.obj", include_normals=False, include_texture=False)

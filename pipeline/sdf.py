@@ -88,10 +88,14 @@ def closest_point_on_triangles(
     return closest, feature
 
 
-SLIVER_AREA_M2 = 1e-12
-"""Triangles smaller than this (a square micrometre) weigh in the pseudo-normals of their
-edges and corners in proportion to their area: a cross product of edges whose length
-rounds away carries no direction."""
+SLIVER_HEIGHT_M = 1e-6
+"""Triangles lower than this (their area over their longest edge; a micrometre) weigh in
+the pseudo-normals of their edges and corners in proportion to their height, and a point
+closest to the inside of one takes the sign of its longest edge: a cross product of edges
+whose height rounds away carries no direction. Measured by height, not area: a sliver 80 mm
+long and 7 nm high (ContactDB's water bottle) has a large area and a normal that a 5 nm
+rounding of its corners (an OBJ round trip) turned over, with the sign of every point
+closest to it, up to 69 mm away."""
 
 
 class MeshDistance:
@@ -119,17 +123,23 @@ class MeshDistance:
         # faces; vertices the sum of their faces weighted by the face's angle there. Only
         # those weights make the sign exact: weighting by area as well gave 162 sign errors
         # in 6000 points around the knife, whose vertices join triangles of very different
-        # sizes. A sliver below SLIVER_AREA_M2, whose normal is rounding noise, counts less.
-        trust = np.minimum(np.asarray(surface.area_faces) / SLIVER_AREA_M2, 1.0)[:, None]
+        # sizes. A sliver lower than SLIVER_HEIGHT_M, whose normal is rounding noise, counts less.
+        edge_lengths = np.asarray(surface.edges_unique_length)[surface.faces_unique_edges]  # (F, 3)
+        height = 2.0 * np.asarray(surface.area_faces) / np.maximum(edge_lengths.max(axis=1), 1e-300)
+        trust = np.minimum(height / SLIVER_HEIGHT_M, 1.0)[:, None]
         edge_normals = np.zeros((len(surface.edges_unique), 3))
         np.add.at(edge_normals, surface.faces_unique_edges.reshape(-1), np.repeat(face_normals * trust, 3, axis=0))
         vertex_normals = np.zeros_like(self.vertices)
         weights = np.asarray(surface.face_angles) * trust  # (F,3)
         np.add.at(vertex_normals, self.faces.reshape(-1), (face_normals[:, None, :] * weights[:, :, None]).reshape(-1, 3))
+        own = face_normals.copy()
+        sliver = trust[:, 0] < 1.0
+        longest = surface.faces_unique_edges[np.arange(len(self.faces)), np.argmax(edge_lengths, axis=1)]
+        own[sliver] = edge_normals[longest[sliver]]
         # Pseudo-normal of every (face, closest feature) in feature-code order, so a query
         # picks its normal with one gather: face, vertices a b c, edges ab bc ca.
         self._feature_normals = np.concatenate(
-            [face_normals[:, None], vertex_normals[self.faces], edge_normals[surface.faces_unique_edges]],
+            [own[:, None], vertex_normals[self.faces], edge_normals[surface.faces_unique_edges]],
             axis=1)  # (F, 7, 3)
 
         # Samples: the centroid and a point near each corner of every triangle of the surface

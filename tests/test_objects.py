@@ -14,8 +14,8 @@ import trimesh
 
 from pipeline.errors import InputError, MeshError, StageError, UnknownNameError
 from pipeline.objects import (
-    BUNDLED_DIR, PreparedObject, bundled_mesh, bundled_objects, bundled_spec, check_name, fill_holes,
-    prepare_object)
+    BUNDLED_DIR, PreparedObject, boundary_loops, bundled_mesh, bundled_objects, bundled_spec, check_name,
+    fill_holes, prepare_object, weld_vertices, zip_cracks)
 from pipeline.params import PrepareParams
 from shared_data import CONTACTDB_MESHES
 
@@ -198,6 +198,81 @@ def test_fill_holes_keeps_the_winding():
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
 
 
+def test_fill_holes_closes_holes_that_meet_at_one_vertex():
+    """Two holes sharing a vertex (a pinch, as in ContactDB's bowl, stapler and toothpaste)
+    make two outgoing boundary edges there; both holes are closed, as separate loops."""
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+    vertex = 0
+    around = np.flatnonzero(np.any(sphere.faces == vertex, axis=1))
+    first = around[0]
+    # A second face at the vertex that shares no edge with the first: the holes touch at
+    # the vertex alone.
+    second = next(f for f in around[1:] if len(set(sphere.faces[f]) & set(sphere.faces[first])) == 1)
+    mesh = trimesh.Trimesh(sphere.vertices, np.delete(sphere.faces, [first, second], axis=0), process=False)
+    loops = boundary_loops(mesh.faces, len(mesh.vertices))
+    assert sorted(len(loop) for loop in loops) == [3, 3] and all(vertex in loop for loop in loops)
+    assert fill_holes(mesh) == 2
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume == pytest.approx(sphere.volume, rel=0.01)
+
+
+def cube_with_crack(twin_offset_m: float | None = None) -> trimesh.Trimesh:
+    """A 4 cm cube whose top face is split at the midpoint of one of its edges, which the
+    side face below does not share (a T-junction); with ``twin_offset_m``, that side face's
+    copy of the edge's far corner is a second vertex that far away."""
+    box = trimesh.creation.box((0.04, 0.04, 0.04))
+    vertices, faces = box.vertices.copy(), box.faces.copy()
+    top = np.flatnonzero(box.face_normals[:, 2] > 0.9)[0]
+    a, b, c = faces[top]
+    middle = len(vertices)
+    vertices = np.vstack([vertices, (vertices[a] + vertices[b]) / 2])
+    faces = np.vstack([np.delete(faces, top, axis=0), [[a, middle, c], [middle, b, c]]])
+    if twin_offset_m is not None:
+        side = next(i for i, f in enumerate(faces) if {a, b} <= set(f.tolist()) and i < len(faces) - 2)
+        twin = len(vertices)
+        vertices = np.vstack([vertices, vertices[b] + twin_offset_m])
+        faces[side][faces[side] == b] = twin
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def test_zip_cracks_splits_t_junctions_without_adding_area():
+    """A crack closes by splitting, with no patch: the volume stays the cube's."""
+    mesh = cube_with_crack()
+    assert not mesh.is_watertight
+    assert zip_cracks(mesh) == 1
+    assert fill_holes(mesh) == 0
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume == pytest.approx(0.04**3, rel=1e-9)
+
+
+def test_weld_vertices_joins_near_duplicates_only():
+    mesh = cube_with_crack(1e-8)  # 10 nm: one vertex
+    assert weld_vertices(mesh) == 1 and zip_cracks(mesh) == 1 and mesh.is_watertight
+    mesh = cube_with_crack(1e-4)  # 0.1 mm: a gap (the midpoint is off the moved edge too)
+    assert weld_vertices(mesh) == 0 and zip_cracks(mesh) == 0 and not mesh.is_watertight
+
+
+def test_prepare_closes_a_crack_without_a_patch(tmp_path):
+    obj = prepared(tmp_path, cube_with_crack(1e-8))
+    assert obj.info["boundary_vertices_welded"] == 1 and obj.info["crack_edges_split"] == 1
+    assert obj.info["watertight"] and obj.info["volume_m3"] == pytest.approx(0.04**3, rel=1e-6)
+    assert any("0 hole(s) were closed (cracks: 1 boundary vertices welded, 1 edge(s) split at T-junctions)" in w
+               for w in obj.info["warnings"])
+
+
+@pytest.mark.skipif(not CONTACTDB.is_dir(), reason=f"{CONTACTDB} is absent")
+@pytest.mark.parametrize("stl", ["bowl.stl", "stapler.stl", "toothpaste.stl"])
+def test_open_contactdb_meshes_are_closed(stl):
+    """ContactDB's three open meshes: cracks (the bowl's seam, the toothpaste's) and holes,
+    some meeting at pinch vertices; all of them close (test_contactdb_meshes_prepare checks
+    the prepared SDF's sign)."""
+    mesh = trimesh.load(CONTACTDB / stl)
+    assert not mesh.is_watertight
+    mesh.merge_vertices(digits_vertex=9)
+    assert zip_cracks(mesh) + fill_holes(mesh) > 0
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+
+
 def test_multi_body_file_is_merged_with_a_warning(tmp_path):
     a = trimesh.creation.box((0.04, 0.04, 0.04))
     b = trimesh.creation.box((0.02, 0.02, 0.02))
@@ -210,6 +285,22 @@ def test_multi_body_file_is_merged_with_a_warning(tmp_path):
     assert any("2 meshes in the file were merged" in w for w in obj.info["warnings"])
     assert any("2 separate bodies" in w for w in obj.info["warnings"])
     assert obj.info["volume_m3"] == pytest.approx(0.04**3 + 0.02**3, rel=1e-6)
+
+
+def test_overlapping_bodies_are_united(tmp_path):
+    """Two boxes that overlap by 1 cm: one solid of their union's volume, and a point inside
+    the first box, 2 mm from the second box's buried face, has the inside sign (the nearest
+    face of the concatenated surfaces gave it the outside one)."""
+    a = trimesh.creation.box((0.04, 0.04, 0.04))
+    b = trimesh.creation.box((0.04, 0.02, 0.02))
+    b.apply_translation((0.03, 0, 0))  # from x = 0.01 to 0.05: 1 cm inside a
+    mesh = trimesh.util.concatenate([a, b])
+    obj = prepared(tmp_path, mesh)
+    assert obj.info["bodies"] == 2 and obj.info["bodies_united"] and obj.info["watertight"]
+    assert any("united into one solid" in w for w in obj.info["warnings"])
+    assert obj.info["volume_m3"] == pytest.approx(0.04**3 + 0.03 * 0.02 * 0.02, rel=1e-6)
+    buried = np.array([[0.008, 0.0, 0.0]])  # inside a, 2 mm from b's face at x = 0.01
+    assert obj.sdf.signed_distance(buried)[0] < -0.005
 
 
 def test_coacd_timeout_falls_back_to_the_hull(tmp_path):
@@ -309,11 +400,49 @@ def test_bundled_object_prepares_compiles_and_settles(bundled_prepared, name):
 @pytest.mark.skipif(not CONTACTDB.is_dir(), reason=f"{CONTACTDB} is absent")
 @pytest.mark.parametrize("stl", sorted(p.name for p in CONTACTDB.glob("*.stl")) if CONTACTDB.is_dir() else [])
 def test_contactdb_meshes_prepare(tmp_path, stl):
+    """Every ContactDB mesh prepares closed, its SDF's sign is that of the generalized
+    winding number of the file's own surface (open or not) away from the surface, and its
+    grid's sign is the saved surface's at every node."""
     name = Path(stl).stem
     prepare_object(CONTACTDB / stl, name, tmp_path / name, PrepareParams())
     obj = PreparedObject.load(tmp_path / name)
     assert obj.parts and obj.info["mass_kg"] > 0
+    assert obj.info["watertight"]
     mujoco.MjModel.from_xml_path(str(obj.mjcf_path))
-    inside = obj.mesh.centroid if obj.info["watertight"] else None
-    if inside is not None and obj.mesh.contains([inside])[0]:
-        assert obj.sdf.signed_distance(inside[None])[0] < 0
+    source = trimesh.load(CONTACTDB / stl)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(source.bounds[0] - 0.02, source.bounds[1] + 0.02, size=(3000, 3))
+    winding = winding_number(source.triangles, points)
+    distance = obj.sdf.signed_distance(points)
+    # Within 2 mm of the surface a hole's fan and the open file differ; a winding number
+    # between 0.1 and 0.9 lies by a hole.
+    clear = (np.abs(distance) > 2e-3) & ((winding < 0.1) | (winding > 0.9))
+    assert clear.mean() > 0.8
+    wrong = (distance < 0)[clear] != (winding > 0.5)[clear]
+    assert not wrong.any(), f"{wrong.sum()} points with the wrong sign, up to {np.abs(distance[clear][wrong]).max() * 1e3:.1f} mm"
+    # Every grid node has the sign of the saved surface (the water bottle's grid, built
+    # before its near-duplicate vertices were welded, had 272 nodes inside out).
+    sdf = obj.sdf
+    axes = [sdf.origin[i] + sdf.spacing * np.arange(n) for i, n in enumerate(sdf.values.shape)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    exact = sdf.exact.query(nodes)[0]
+    grid = sdf.values.reshape(-1)
+    away = np.abs(exact) > 1e-4
+    assert np.array_equal(np.sign(grid[away]), np.sign(exact[away])), \
+        f"{np.count_nonzero(np.sign(grid[away]) != np.sign(exact[away]))} grid nodes with the wrong sign"
+
+
+def winding_number(triangles: np.ndarray, points: np.ndarray, chunk: int = 100) -> np.ndarray:
+    """(N,) generalized winding number (Jacobson et al. 2013) of points (N, 3) with respect
+    to triangles (F, 3, 3): 1 inside a closed outward surface, 0 outside, and close to
+    those about a surface with small holes. Van Oosterom and Strackee's solid angle."""
+    out = np.empty(len(points))
+    for start in range(0, len(points), chunk):
+        rel = triangles[None] - points[start:start + chunk, None, None]  # (n, F, 3, 3)
+        a, b, c = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        det = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+        dots = (np.einsum("nfi,nfi->nf", a, b) * lc + np.einsum("nfi,nfi->nf", b, c) * la
+                + np.einsum("nfi,nfi->nf", c, a) * lb)
+        out[start:start + chunk] = np.arctan2(det, la * lb * lc + dots).sum(axis=1) / (2 * np.pi)
+    return out
