@@ -3,7 +3,8 @@
 Each benchmark writes reports/benchmarks/<name>.md; a full run (no name filter) also writes
 reports/benchmarks/index.md: every benchmark with its status and wall time, so a report can
 be told apart from one left over by an earlier, partial run. A full run also runs the sweeps
-over every bundled object (``SWEEPS``); ``--quick`` leaves them out.
+over every bundled object and every ContactDB mesh of ``../shared/data`` (``SWEEPS``);
+``--quick`` leaves them out.
 
 Usage: python -m benchmarks.run_all [--quick] [NAME_FILTER ...]
 """
@@ -19,7 +20,8 @@ HERE = Path(__file__).resolve().parent
 # Runs of a benchmark with arguments, after its plain run, and sweep-only modules (no
 # arguments; they have no plain run): (module, arguments, report).
 SWEEPS = [("bench_sample", ["--sweep"], "sample_sweep"), ("bench_batch", ["--sweep"], "batch_sweep"),
-          ("bench_optimize_sweep", [], "optimize_sweep")]
+          ("bench_optimize_sweep", [], "optimize_sweep"),
+          ("bench_optimize_sweep", ["--contactdb"], "optimize_sweep_contactdb")]
 SWEEP_ONLY = {module for module, extra, _ in SWEEPS if not extra}
 
 
