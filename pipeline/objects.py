@@ -214,14 +214,15 @@ def check_mesh(mesh: trimesh.Trimesh, path: Path, params: PrepareParams) -> tupl
         report["boundary_vertices_welded"] = welded
         report["crack_edges_split"] = zipped
         trimesh.repair.fix_winding(mesh)
-        cracks = ", ".join(([f"{welded} boundary vertices welded"] if welded else [])
-                           + ([f"{zipped} edge(s) split at T-junctions"] if zipped else []))
-        cracks = f" (cracks: {cracks})" if cracks else ""
+        crack_repairs = (([f"{welded} boundary vertices welded"] if welded else [])
+                         + ([f"{zipped} edge(s) split at T-junctions"] if zipped else []))
+        cracks = f"cracks: {', '.join(crack_repairs)}" if crack_repairs else ""
         if mesh.is_watertight:
-            warnings.append(f"{path.name}: the surface was not watertight; {holes} hole(s) were closed{cracks}")
+            warnings.append(f"{path.name}: the surface was not watertight; {holes} hole(s) were closed"
+                            + (f" ({cracks})" if cracks else ""))
         else:
             warnings.append(f"{path.name}: the surface is not watertight and could not be closed "
-                            f"({holes} hole(s) filled{cracks and ';' + cracks[1:-1]}); continuing: the SDF "
+                            f"({holes} hole(s) filled{'; ' + cracks if cracks else ''}); continuing: the SDF "
                             "sign near the openings and the volume (taken from the convex pieces) are approximate")
     if mesh.is_watertight and mesh.volume < 0:
         mesh.invert()  # inside-out winding: normals must point outward for the SDF sign
@@ -454,9 +455,9 @@ def fill_holes(mesh: trimesh.Trimesh) -> int:
     returns the loops closed.
 
     Works in place. The fan runs against the loop's direction so the new triangles keep the
-    surface's winding. Holes that meet at a pinch vertex are closed as separate loops: before,
-    such loops were left open, and the bowl, stapler and toothpaste of ContactDB stayed open,
-    their SDF's sign wrong up to 66 mm from the bowl's surface.
+    surface's winding. Holes that meet at a pinch vertex are closed as separate loops (before,
+    they were left open: ContactDB's stapler and toothpaste prepared open). A crack's loops
+    enclose no area and must be closed by :func:`zip_cracks` first.
     """
     n = len(mesh.vertices)
     new_vertices, new_faces = [], []
