@@ -778,10 +778,12 @@ def self_collision_pairs(geom_xpos, geom_xmat, geom_ids, types, sizes, bound_rad
 
 
 @_compile
-def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, shape, origin, spacing):
+def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, shape, origin, spacing, cell_minima,
+                 floor):
     """World positions of the points fixed in the ``close`` geoms (stored geom by geom:
     ``start[g] + range(count[g])``, at ``local``) that lie inside the grid, and their
-    indices."""
+    indices; a point whose cell's least node distance (``cell_minima``, see
+    ``ObjectSDF.cell_minima``) exceeds ``floor`` is left out (its grid distance does)."""
     total = 0
     for j in range(len(geom_ids)):
         if close[j]:
@@ -801,10 +803,16 @@ def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, sha
             points[kept, 1] = geom_xpos[geom, 1] + (m[3] * lx + m[4] * ly + m[5] * lz)
             points[kept, 2] = geom_xpos[geom, 2] + (m[6] * lx + m[7] * ly + m[8] * lz)
             keep = True
+            cell = 0
             for k in range(3):
                 u = (points[kept, k] - origin[k]) / spacing
                 if not (u >= 0 and u <= shape[k] - 1):
                     keep = False
+                    break
+                # The cell trilinear() interpolates the point in, its index in C order.
+                cell = cell * (shape[k] - 1) + min(np.int64(u), shape[k] - 2)
+            if keep and cell_minima[cell] > floor:
+                keep = False
             if keep:
                 index[kept] = s
                 kept += 1
@@ -814,7 +822,7 @@ def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, sha
 @_compile
 def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sample_start, sample_count,
                         sample_local, probe_start, probe_count, probe_local, probe_radius, thumb, table, shape,
-                        origin, spacing, band):
+                        origin, spacing, band, cell_minima):
     """The grid part of ``tasks.PenetrationTask.object_queries`` in one pass.
 
     Geom centres inside the grid get the grid distance; a geom whose centre is farther
@@ -823,7 +831,9 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     palm can reach the object from a centre beyond the grid's padding. The samples of
     the other geoms (stored geom by geom: ``sample_start[g] + range(sample_count[g])``),
     then their axis probes (``probe_start``, ``probe_count``, ``probe_local``), that lie
-    inside the grid, then the thumb point if inside, are looked up with :func:`grid_query`.
+    inside the grid, then the thumb point if inside, are looked up with :func:`grid_query`;
+    a sample whose cell's least node distance (``cell_minima``) exceeds ``reach`` is left
+    out, as its grid distance does (no caller needs a sample beyond the margin).
     A probe's answer is that of its ball: the distance less ``probe_radius``, flagged
     IN_BAND when that is below ``band`` (inside the object included).
 
@@ -860,10 +870,12 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
                 np.empty((0, 3)), False, np.empty((0, 4)), np.empty(0, dtype=np.uint8)
         if centre_values[j, 0] < bound_radius[j] + reach:
             close[j] = True
+    # A sample's grid distance is at least its cell's least node distance: those beyond
+    # reach by more than rounding are skipped before the interpolation.
     samples_idx, samples = _hand_points(geom_xpos, geom_xmat, geom_ids, close, sample_start, sample_count,
-                                        sample_local, shape, origin, spacing)
+                                        sample_local, shape, origin, spacing, cell_minima, reach + 1e-9)
     probes_idx, probes = _hand_points(geom_xpos, geom_xmat, geom_ids, close, probe_start, probe_count,
-                                      probe_local, shape, origin, spacing)
+                                      probe_local, shape, origin, spacing, cell_minima, np.inf)
     thumb_near = True
     for k in range(3):
         u = (thumb[k] - origin[k]) / spacing

@@ -304,6 +304,7 @@ class ObjectSDF:
     _exact: MeshDistance | None = field(default=None, repr=False)
     _table: np.ndarray | None = field(default=None, repr=False)
     _grid: tuple | None = field(default=None, repr=False)
+    _cell_minima: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def build(cls, mesh: trimesh.Trimesh, resolution: int = 64, padding_m: float = 0.05,
@@ -358,6 +359,28 @@ class ObjectSDF:
             channels = [values, *np.gradient(values, self.spacing)]
             self._table = np.ascontiguousarray(np.stack(channels, axis=-1).reshape(-1, 4))
         return self._table
+
+    def cell_minima(self) -> np.ndarray:
+        """((nx - 1) * (ny - 1) * (nz - 1),) every cell's least node distance, metres, cells
+        in C order. Trilinear interpolation weighs a cell's 8 nodes with weights >= 0 that
+        sum to 1, so no point of the cell gets a grid distance below it: a cheap lower bound
+        that lets a caller skip points that cannot be near the surface."""
+        if self._cell_minima is None:
+            values = np.asarray(self.values, dtype=np.float64)
+            least = values[:-1, :-1, :-1]
+            for i, j, k in _CORNERS[1:]:
+                least = np.minimum(least, values[i:values.shape[0] - 1 + i, j:values.shape[1] - 1 + j,
+                                                 k:values.shape[2] - 1 + k])
+            self._cell_minima = np.ascontiguousarray(least.reshape(-1))
+        return self._cell_minima
+
+    def grid_lower_bound(self, points: np.ndarray) -> np.ndarray:
+        """(N,) a lower bound, metres, on the grid distance of points (N, 3) inside the grid
+        (:meth:`in_grid`): :meth:`cell_minima` of the cell that interpolates them."""
+        shape = np.array(self.values.shape)
+        u = _clip((np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin) / self.spacing, 0.0, shape - 1)
+        cell = np.minimum(u.astype(np.int64), shape - 2)
+        return self.cell_minima()[cell @ np.array([(shape[1] - 1) * (shape[2] - 1), shape[2] - 1, 1])]
 
     def in_grid(self, points: np.ndarray) -> np.ndarray:
         """(N,) True where a point lies inside the grid (interpolated), False where exact."""

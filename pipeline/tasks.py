@@ -1121,6 +1121,9 @@ class PenetrationTask(_ResidualTask):
         self.object_sdf = object_sdf
         self.sqrt_w = np.sqrt(params.lambda_i)
         self.margin = max(params.penetration_margin_m, 0.0)
+        self.reach = self.margin + 0.002
+        """Metres: samples and probes are queried where their distance may be below this,
+        the margin plus 2 mm of slack for the grid's error against the exact distance."""
         self.exact_sdf = True
         self._queries_key: bytes | None = None
         self._queries: dict[str, Any] | None = None
@@ -1153,7 +1156,7 @@ class PenetrationTask(_ResidualTask):
         # A geom whose bounding sphere is clear of the object (centre SDF > radius + margin)
         # has no sample within the margin: skip its samples (the SDF is 1-Lipschitz).
         centres = data.geom_xpos[hand.geom_ids]
-        reach = hand.bound_radius + self.margin + 0.002
+        reach = hand.bound_radius + self.reach
         candidate = object_near(sdf, centres)
         centre_dist, _ = object_query(sdf, centres[candidate], self.exact_sdf, in_grid=True)
         close = np.zeros(len(centres), dtype=bool)
@@ -1167,6 +1170,12 @@ class PenetrationTask(_ResidualTask):
         samples_idx = np.flatnonzero(close[hand.sample_geom])
         samples = hand.sample_world(data, samples_idx)
         keep = object_near(sdf, samples)
+        lower_bound = getattr(sdf, "grid_lower_bound", None)
+        if lower_bound is not None and keep.any():
+            # A grid distance is at least its cell's least node distance: the samples whose
+            # cell lies beyond reach by more than rounding need no query.
+            inside = np.flatnonzero(keep)
+            keep[inside] = lower_bound(samples[inside]) <= self.reach + 1e-9
         samples_idx, samples = samples_idx[keep], samples[keep]
         thumb = data.site_xpos[hand.thumb_site_id][None]
         thumb_near = bool(object_near(sdf, thumb)[0])
@@ -1194,7 +1203,7 @@ class PenetrationTask(_ResidualTask):
         if len(hand.probe_geom) == 0:
             return queries
         sdf = self.object_sdf
-        reach = self.margin + 0.002
+        reach = self.reach
         probes = hand.probe_world(data)
         index = np.flatnonzero(object_near(sdf, probes))
         dist, grad = object_query(sdf, probes[index], exact=False, in_grid=True)
@@ -1229,10 +1238,11 @@ class PenetrationTask(_ResidualTask):
         table, shape, origin, spacing, band = grid_arrays(self.exact_sdf)
         view = hand.compiled_view()  # starts, counts and local samples in geom order
         thumb = data.site_xpos[hand.thumb_site_id]
-        reach = self.margin + 0.002
+        reach = self.reach
         exact_centres, samples_idx, samples, probes_idx, probes, thumb_near, values, flags = \
             kernels.hand_object_queries(data.geom_xpos, data.geom_xmat, view[0], view[3], reach, view[6], view[7],
-                                        view[8], *hand.compiled_probes, thumb, table, shape, origin, spacing, band)
+                                        view[8], *hand.compiled_probes, thumb, table, shape, origin, spacing, band,
+                                        sdf.cell_minima())
         if exact_centres:
             return None
         count, probe_end = len(samples), len(samples) + len(probes)

@@ -87,6 +87,33 @@ def test_outside_grid_is_exact_and_positive(box_sdf_grid):
     assert np.allclose(box_sdf_grid.gradient(points)[0], [1, 0, 0])
 
 
+def test_cell_lower_bound_is_below_the_grid_distance_and_attained(knife):
+    """grid_lower_bound never exceeds the interpolated grid distance (what lets the
+    optimizer skip hand samples beyond its margin unqueried), and it is the least node of
+    the point's cell: at that node the two are equal."""
+    sdf = ObjectSDF.build(knife, resolution=40)
+    rng = np.random.default_rng(5)
+    shape = np.array(sdf.shape)
+    top = sdf.origin + (shape - 1) * sdf.spacing
+    points = rng.uniform(sdf.origin, top, size=(20000, 3))
+    # The far faces and edges of the grid too, where a cell index is clamped.
+    points[:200, 0] = top[0]
+    points[200:400, 1:] = top[1:]
+    bound = sdf.grid_lower_bound(points)
+    interpolated = sdf._interpolate(points)[:, 0]
+    assert np.all(bound <= interpolated + 1e-12)
+    assert np.mean(interpolated - bound) < 2 * sdf.spacing  # a useful bound, not -inf
+    cell = np.minimum(((points - sdf.origin) / sdf.spacing).astype(int), shape - 2)
+    values = sdf.values.astype(np.float64)
+    for p, c in zip(points[::997], cell[::997]):
+        corners = values[c[0]:c[0] + 2, c[1]:c[1] + 2, c[2]:c[2] + 2]
+        least = np.unravel_index(np.argmin(corners), (2, 2, 2))
+        node = sdf.origin + (c + np.array(least)) * sdf.spacing
+        assert sdf.grid_lower_bound(p[None])[0] == corners.min()
+        # Rounding of the node's coordinates may move it into the neighbouring cell.
+        assert sdf._interpolate(node[None])[0, 0] == pytest.approx(corners.min(), abs=1e-7)
+
+
 def test_matches_trimesh_on_random_points_near_a_bundled_mesh():
     mesh = trimesh.load(bundled_mesh("mug"), force="mesh")
     sdf = ObjectSDF.build(mesh)

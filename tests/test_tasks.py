@@ -525,6 +525,40 @@ def test_compiled_object_queries_equal_the_numpy_ones(grid_sphere, gap, hand_nam
     assert inside > 0 or gap > 0  # pressed in, some samples are inside
 
 
+@pytest.mark.parametrize("compiled", [True, False] if kernels.AVAILABLE else [False])
+def test_samples_left_out_by_their_cells_change_no_term(grid_sphere, compiled, monkeypatch):
+    """The penetration task skips hand samples whose grid cell lies beyond its margin
+    (``ObjectSDF.cell_minima``): fewer samples are queried, and the task's rows, depth and
+    thumb answer are those with every sample of the near geoms queried."""
+    hand = load_hand("allegro")
+    params = OptimizeParams()
+    queried = {True: 0, False: 0}
+    near = 0
+    for gap, seed in ((-0.002, 30), (0.004, 31), (0.02, 32), (0.01, 33)):
+        _, geometry, kinematics, configuration, _, sdf = setup(hand, params, gap, seed, grid_sphere)
+        answers = {}
+        for cull in (True, False):
+            with monkeypatch.context() as patch:
+                patch.setattr(kernels, "AVAILABLE", compiled)
+                if not cull:
+                    never = np.full(len(grid_sphere.cell_minima()), -np.inf)
+                    patch.setattr(grid_sphere, "cell_minima", lambda: never)
+                    patch.setattr(grid_sphere, "grid_lower_bound", lambda points: np.full(len(points), -np.inf))
+                task = PenetrationTask(geometry, kinematics, sdf, params)
+                answers[cull] = (task.object_queries(configuration), task.state(configuration))
+                queried[cull] += len(answers[cull][0]["samples_idx"])
+        (got, got_state), (want, want_state) = answers[True], answers[False]
+        for name in ("error", "near_points", "near_dist", "near_grad", "near_bodies", "inside_of_near", "bodies"):
+            np.testing.assert_array_equal(got_state[name], want_state[name])
+        assert got_state["depth"] == want_state["depth"]
+        assert (got["thumb"] is None) == (want["thumb"] is None)
+        if want["thumb"] is not None:
+            np.testing.assert_array_equal(got["thumb"][0], want["thumb"][0])
+        near += len(want_state["near_dist"])
+    assert near > 0
+    assert queried[True] < queried[False]
+
+
 def test_rows_the_step_box_implies_are_left_out_without_changing_the_step(hand):
     """PenetrationLimit with the trust region's box drops only rows that no step inside
     the box can violate: fewer rows, and the QP step is the one with every row."""
@@ -739,7 +773,7 @@ def test_axis_probes_near_the_object_are_exact_and_the_rest_close_to_it(grid_sph
         [geometry.geom_body, [hand.model.site_bodyid[hand.thumb_site_id]]]))
     task = PenetrationTask(geometry, kinematics, grid_sphere, params)
     band = grid_sphere.exact_band_cells * grid_sphere.spacing
-    reach = task.margin + 0.002
+    reach = task.reach
     configuration = mink.Configuration(hand.model)
     samples = len(geometry.sample_geom)
     tip = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_GEOM, "index_distal_collision")
