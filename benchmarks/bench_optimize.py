@@ -16,7 +16,8 @@ full-size D of the same object and hand optimized on 2 workers for each of the o
 intents, and the L_grasp goal checked on Barrett's and human20's full-size D too. Last, looser
 stopping tolerances on that D, and a screen on the loosest: what they save against which
 grasps they rank on top. And where one QP solve's time goes: the compiled kernels, daqp and
-MuJoCo against the Python around them, which bounds what removing that Python could gain.
+MuJoCo against the Python around them, which bounds what removing that Python could gain;
+and what the cull of hand samples by their grid cell saves, with it and without it alternating.
 Run as ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
@@ -68,6 +69,10 @@ measure is ~4x slower per grasp, too slow for all of a full-size D)."""
 SCREEN_SHARE = 0.1
 """Share of D, lowest L first, that the screen (the loosest stop's run) hands on to be
 optimized again from where it stopped, at the default tolerance."""
+CULL_ROUNDS = 3
+"""Rounds of the cell-cull A/B: the warm optimizer with the penetration task's cull of hand
+samples by their grid cell (``ObjectSDF.cell_minima``) and without it, alternating, so that
+the host's drift falls on both alike."""
 
 
 class FixedResidual:
@@ -206,6 +211,38 @@ def cpu_seconds() -> float:
     """CPU time of this process and of its finished children (the workers), seconds."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def cull_ab(optimizer, sdf, qpos: np.ndarray, rounds: int) -> tuple[float, float, bool]:
+    """The warm ``optimizer`` on every configuration of ``qpos`` (M, nq), one BLAS thread,
+    ``rounds`` times with the penetration task's cell cull and without it (``sdf``'s cell
+    bound made -inf, so every sample of a near geom is queried), alternating.
+
+    Returns:
+        (median CPU ms per QP solve with the cull, the same without it, whether every
+        result (qpos, L, depth, iterations) is bitwise the same both ways).
+    """
+    from pipeline.threads import one_blas_thread
+
+    never = np.full(len(sdf.cell_minima()), -np.inf)
+    per_solve: dict[bool, list[float]] = {True: [], False: []}
+    found: dict[bool, list] = {}
+    with one_blas_thread():
+        for _, cull in itertools.product(range(rounds), (True, False)):
+            with mock.patch.object(sdf, "cell_minima", (lambda: never) if not cull else sdf.cell_minima), \
+                    mock.patch.object(sdf, "grid_lower_bound", (lambda points: np.full(len(points), -np.inf))
+                                      if not cull else sdf.grid_lower_bound):
+                start = time.process_time()
+                results = [optimizer.optimize(q) for q in qpos]
+                seconds = time.process_time() - start
+            per_solve[cull].append(1e3 * seconds / sum(r.iterations for r in results))
+            found[cull] = results
+
+    def record(results: list) -> np.ndarray:
+        return np.array([np.concatenate([r.qpos, [r.residual, r.penetration_mm, r.iterations]]) for r in results])
+
+    return (float(np.median(per_solve[True])), float(np.median(per_solve[False])),
+            bool(np.array_equal(record(found[True]), record(found[False]))))
 
 
 def time_split(optimizer, qpos: np.ndarray) -> tuple[float, float, list[tuple[str, float, float]]]:
@@ -399,12 +436,13 @@ def main() -> None:
                 and np.array_equal([r.penetration_mm for r in warm_results], runs[2].scores["penetration_mm"]))
 
         # Where a QP solve's time goes, per intent, on the same warm problem.
-        split = {}
+        split, culled = {}, {}
         for intent in FULL_SIZE_INTENTS:
             split_optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_maps[intent], params, 0),
                                              obj.sdf, params)
             split_optimizer.optimize(all_qpos[0])
             split[intent] = time_split(split_optimizer, all_qpos)
+            culled[intent] = cull_ab(split_optimizer, obj.sdf, all_qpos, CULL_ROUNDS)
 
         # Baseline: the same objective with scipy, on the first grasps of D.
         optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
@@ -664,6 +702,19 @@ what the stage could reach with no Python left at all.
 The largest timed callees, intent `{FULL_SIZE_INTENTS[0]}`:
 
 {markdown_table(["callee", "ms per QP solve", "calls per QP solve"], split[FULL_SIZE_INTENTS[0]][2][:10])}
+
+## Hand samples left out by their grid cell (A/B, one warm optimizer, one BLAS thread, the D above)
+
+The penetration task uses only the hand samples within its margin; a grid cell's least node
+distance bounds every interpolated distance in the cell from below, so a sample whose cell
+lies beyond the margin + 2 mm is left out before interpolating it (`ObjectSDF.cell_minima`).
+Without it every sample of a geom near the object is interpolated. {CULL_ROUNDS} rounds each way,
+alternating; CPU time per QP solve, median of the rounds:
+
+{markdown_table(["intent", "grasps", "ms per QP solve, cull", "ms per QP solve, no cull", "speed-up",
+                 "results bitwise the same"],
+                [[intent, len(all_qpos), culled[intent][0], culled[intent][1], culled[intent][1] / culled[intent][0],
+                  culled[intent][2]] for intent in FULL_SIZE_INTENTS])}
 """
     path = write_report("optimize", "optimize: throughput and residuals vs scipy least_squares", body)
     print(path.read_text())
