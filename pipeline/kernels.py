@@ -822,7 +822,7 @@ def _hand_points(geom_xpos, geom_xmat, geom_ids, close, start, count, local, sha
 @_compile
 def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sample_start, sample_count,
                         sample_local, probe_start, probe_count, probe_local, probe_radius, thumb, table, shape,
-                        origin, spacing, band, cell_minima):
+                        origin, spacing, band, cell_minima, sample_floor):
     """The grid part of ``tasks.PenetrationTask.object_queries`` in one pass.
 
     Geom centres inside the grid get the grid distance; a geom whose centre is farther
@@ -832,8 +832,8 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
     the other geoms (stored geom by geom: ``sample_start[g] + range(sample_count[g])``),
     then their axis probes (``probe_start``, ``probe_count``, ``probe_local``), that lie
     inside the grid, then the thumb point if inside, are looked up with :func:`grid_query`;
-    a sample whose cell's least node distance (``cell_minima``) exceeds ``reach`` is left
-    out, as its grid distance does (no caller needs a sample beyond the margin).
+    a sample whose cell's least node distance (``cell_minima``) exceeds ``sample_floor`` is
+    left out, as its grid distance does (no caller needs a sample beyond the margin).
     A probe's answer is that of its ball: the distance less ``probe_radius``, flagged
     IN_BAND when that is below ``band`` (inside the object included).
 
@@ -870,10 +870,8 @@ def hand_object_queries(geom_xpos, geom_xmat, geom_ids, bound_radius, reach, sam
                 np.empty((0, 3)), False, np.empty((0, 4)), np.empty(0, dtype=np.uint8)
         if centre_values[j, 0] < bound_radius[j] + reach:
             close[j] = True
-    # A sample's grid distance is at least its cell's least node distance: those beyond
-    # reach by more than rounding are skipped before the interpolation.
     samples_idx, samples = _hand_points(geom_xpos, geom_xmat, geom_ids, close, sample_start, sample_count,
-                                        sample_local, shape, origin, spacing, cell_minima, reach + 1e-9)
+                                        sample_local, shape, origin, spacing, cell_minima, sample_floor)
     probes_idx, probes = _hand_points(geom_xpos, geom_xmat, geom_ids, close, probe_start, probe_count,
                                       probe_local, shape, origin, spacing, cell_minima, np.inf)
     thumb_near = True

@@ -360,6 +360,13 @@ class ObjectSDF:
             self._table = np.ascontiguousarray(np.stack(channels, axis=-1).reshape(-1, 4))
         return self._table
 
+    def _cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u (N, 3), corner (N, 3)): points (N, 3) in grid coordinates clamped into the grid,
+        and the node index of the cell that interpolates each (its lowest corner)."""
+        shape = np.array(self.values.shape)
+        u = _clip((points - self.origin) / self.spacing, 0.0, shape - 1)
+        return u, np.minimum(u.astype(np.int64), shape - 2)
+
     def cell_minima(self) -> np.ndarray:
         """((nx - 1) * (ny - 1) * (nz - 1),) every cell's least node distance, metres, cells
         in C order. Trilinear interpolation weighs a cell's 8 nodes with weights >= 0 that
@@ -377,10 +384,9 @@ class ObjectSDF:
     def grid_lower_bound(self, points: np.ndarray) -> np.ndarray:
         """(N,) a lower bound, metres, on the grid distance of points (N, 3) inside the grid
         (:meth:`in_grid`): :meth:`cell_minima` of the cell that interpolates them."""
-        shape = np.array(self.values.shape)
-        u = _clip((np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin) / self.spacing, 0.0, shape - 1)
-        cell = np.minimum(u.astype(np.int64), shape - 2)
-        return self.cell_minima()[cell @ np.array([(shape[1] - 1) * (shape[2] - 1), shape[2] - 1, 1])]
+        _, cell = self._cells(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        _, ny, nz = self.values.shape
+        return self.cell_minima()[cell @ np.array([(ny - 1) * (nz - 1), nz - 1, 1])]
 
     def in_grid(self, points: np.ndarray) -> np.ndarray:
         """(N,) True where a point lies inside the grid (interpolated), False where exact."""
@@ -410,8 +416,7 @@ class ObjectSDF:
         if kernels.AVAILABLE:
             return kernels.trilinear(self._interp_table(), shape, np.asarray(self.origin, dtype=np.float64),
                                      float(self.spacing), np.ascontiguousarray(points, dtype=np.float64))
-        u = _clip((points - self.origin) / self.spacing, 0.0, shape - 1)
-        corner = np.minimum(u.astype(np.int64), shape - 2)
+        u, corner = self._cells(points)
         frac = u - corner
         strides = np.array([shape[1] * shape[2], shape[2], 1])
         index = (corner @ strides)[:, None] + _CORNERS @ strides  # (N, 8)

@@ -1124,6 +1124,10 @@ class PenetrationTask(_ResidualTask):
         self.reach = self.margin + 0.002
         """Metres: samples and probes are queried where their distance may be below this,
         the margin plus 2 mm of slack for the grid's error against the exact distance."""
+        self.cell_floor = self.reach + 1e-9
+        """Metres: a sample whose grid cell's least node distance (``ObjectSDF.cell_minima``)
+        exceeds this cannot be within reach (a grid distance is at least that least node, up
+        to the interpolation's rounding) and is not queried."""
         self.exact_sdf = True
         self._queries_key: bytes | None = None
         self._queries: dict[str, Any] | None = None
@@ -1172,10 +1176,8 @@ class PenetrationTask(_ResidualTask):
         keep = object_near(sdf, samples)
         lower_bound = getattr(sdf, "grid_lower_bound", None)
         if lower_bound is not None and keep.any():
-            # A grid distance is at least its cell's least node distance: the samples whose
-            # cell lies beyond reach by more than rounding need no query.
             inside = np.flatnonzero(keep)
-            keep[inside] = lower_bound(samples[inside]) <= self.reach + 1e-9
+            keep[inside] = lower_bound(samples[inside]) <= self.cell_floor
         samples_idx, samples = samples_idx[keep], samples[keep]
         thumb = data.site_xpos[hand.thumb_site_id][None]
         thumb_near = bool(object_near(sdf, thumb)[0])
@@ -1242,7 +1244,7 @@ class PenetrationTask(_ResidualTask):
         exact_centres, samples_idx, samples, probes_idx, probes, thumb_near, values, flags = \
             kernels.hand_object_queries(data.geom_xpos, data.geom_xmat, view[0], view[3], reach, view[6], view[7],
                                         view[8], *hand.compiled_probes, thumb, table, shape, origin, spacing, band,
-                                        sdf.cell_minima())
+                                        sdf.cell_minima(), self.cell_floor)
         if exact_centres:
             return None
         count, probe_end = len(samples), len(samples) + len(probes)
