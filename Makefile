@@ -16,7 +16,7 @@ setup: $(VENV)/.installed system-deps
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e ".[dev,ray]"
+	$(PY) -m pip install -e ".[dev,ray,qp]"
 	touch $@
 
 system-deps:

@@ -658,7 +658,7 @@ cores for Allegro.
   With penalties alone (scipy's problem) the attraction pulls parts up to
   {float(ours_penalty_depth.max()):.1f} mm (mink) and {float(theirs_depth.max()):.1f} mm (scipy) into the object; the stage
   default's hard rows hold the 2 mm bound.
-- QP solvers: only daqp is installed for qpsolvers here, so no other backend was measured.
+- QP solvers: daqp against every other installed backend, on these QPs and end to end: `qp_solvers.md`.
 
 ## Initial LM damping, same D (one warm optimizer each)
 

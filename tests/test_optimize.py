@@ -3,10 +3,13 @@ the object, lower L_grasp, and do not depend on the number of worker processes."
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import multiprocessing
 from pathlib import Path
 from types import SimpleNamespace
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -217,6 +220,38 @@ def test_direct_qp_step_is_the_step_of_mink_solve_ik(mug, hand_name):
             assert ours is not None
             np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
             assert np.abs(ours).max() > 1e-4  # a real step, not the trivial one
+            compared += 1
+    assert compared >= 4
+
+
+@pytest.mark.parametrize("hand_name", ["allegro", "barrett"])
+def test_another_qp_backend_takes_the_same_step(mug, hand_name):
+    """``OptimizeParams.solver`` hands the step's QP to another backend through
+    mink.solve_ik (for Barrett with the couplings as equality rows): quadprog, an exact
+    active-set method like daqp, finds the same step as the optimizer's direct daqp call."""
+    pytest.importorskip("quadprog")
+    hand = load_hand(hand_name)
+    contact_map = region_contact_map(mug, np.array([0.03, -0.05, -0.01]), np.array([0.09, 0.05, 0.1]))
+    optimizers = {}
+    for solver in ("daqp", "quadprog"):
+        params = dataclasses.replace(OptimizeParams(), solver=solver)
+        optimizers[solver] = GraspOptimizer(HandGeometry.from_hand(hand, params),
+                                            ContactPoints.select(contact_map, params, 0), mug.sdf, params)
+    compared = 0
+    for qpos in grasp_qpos(hand, grasps_around(mug, hand, 4, seed=5)):
+        steps = {}
+        for damping in (25.0, 1e-3):
+            for solver, optimizer in optimizers.items():
+                optimizer.configuration.update(optimizer.clip_to_limits(qpos))
+                optimizer._freeze()
+                # daqp must not answer for the other backend: its step is that backend's.
+                with mock.patch("daqp.solve", side_effect=AssertionError("daqp called")) if solver != "daqp" \
+                        else contextlib.nullcontext():
+                    steps[solver] = optimizer.step(damping)
+            if np.abs(steps["daqp"]).max() < 1e-4:
+                continue  # nothing within reach pulls: both steps are zero
+            np.testing.assert_allclose(steps["quadprog"], steps["daqp"], rtol=0,
+                                       atol=1e-6 * np.abs(steps["daqp"]).max())
             compared += 1
     assert compared >= 4
 

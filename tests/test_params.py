@@ -52,3 +52,13 @@ def test_bad_toml_names_the_file(tmp_path: Path) -> None:
         load_params(toml)
     with pytest.raises(InputError, match="does not exist"):
         load_params(tmp_path / "absent.toml")
+
+
+def test_an_unknown_qp_solver_lists_the_installed_ones() -> None:
+    import qpsolvers
+
+    with pytest.raises(UnknownNameError, match=r"unknown QP solver 'daqq' in --set: \[optimize\]; available: .*daqp"):
+        load_params(None, ["optimize.solver=daqq"])
+    other = next((name for name in qpsolvers.available_solvers if name != "daqp"), None)
+    if other is not None:
+        assert load_params(None, [f"optimize.solver={other}"]).optimize.solver == other

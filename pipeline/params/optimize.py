@@ -233,7 +233,10 @@ class OptimizeParams:
     minus this (the grid's p99 error near the surface), so the exact final depth keeps
     the bound, metres."""
     solver: str = "daqp"
-    """QP solver for ``mink.solve_ik`` (measured in benchmarks/bench_optimize.py)."""
+    """QP solver of the LM step: daqp, called directly on the QP that ``mink.solve_ik``
+    builds, or any other backend qpsolvers finds installed, through ``mink.solve_ik``
+    (``pip install -e ".[qp]"`` installs those measured in benchmarks/bench_qp_solvers.py:
+    daqp was the fastest, quadprog the only other within 2x of it)."""
     coupling_cost: float = 1.0
     """Cost of mink's EqualityConstraintTask, which holds the couplings as hard QP
     equalities where the optimizer does not step in the independent DOFs (a ``solver``
@@ -241,6 +244,12 @@ class OptimizeParams:
     cost only scales the feedback that removes drift."""
 
     def __post_init__(self) -> None:
+        if self.solver != "daqp":
+            import qpsolvers  # checks every backend it knows: only where another one is asked for
+
+            if self.solver not in qpsolvers.available_solvers:
+                raise UnknownNameError("QP solver", self.solver, qpsolvers.available_solvers,
+                                       where="[optimize] solver")
         if self.restart_choice not in RESTART_CHOICES:
             raise UnknownNameError("restart choice", self.restart_choice, RESTART_CHOICES,
                                    where="[optimize] restart_choice")
