@@ -207,6 +207,33 @@ def tolerance_row(label: str, result, seconds: float, reference_top: np.ndarray,
             f"{len(set(top.tolist()) & set(reference_top.tolist()))} / {top_k}", f"{100 * decreased.mean():.1f} %"]
 
 
+def small_d(tmp: Path, hand) -> tuple:
+    """The benchmark's object prepared under ``tmp``, its small D for ``hand``
+    (``APPROACH_POINTS`` sampler seeds) and a contact map of every intent of
+    ``FULL_SIZE_INTENTS`` from the object's specs: what this benchmark and those that reuse
+    its D (``bench_optimize_steps``, ``bench_qp_solvers``) optimize.
+
+    Returns:
+        (PreparedObject, the D (``GraspSet``), the sampler's wall seconds, {intent: ContactMap}).
+    """
+    from pipeline.contact import build_contact_map
+    from pipeline.objects import PreparedObject, prepare_object
+    from pipeline.params import ContactParams, PrepareParams, SampleParams
+    from pipeline.sample import sample_grasps
+
+    prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
+    obj = PreparedObject.load(tmp / "prepare")
+    started = time.perf_counter()
+    sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
+                                        max_approach_points=APPROACH_POINTS)
+    D = sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0)
+    sample_seconds = time.perf_counter() - started
+    contact_maps = {intent: build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
+                                              spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+                    for intent in FULL_SIZE_INTENTS}
+    return obj, D, sample_seconds, contact_maps
+
+
 def cpu_seconds() -> float:
     """CPU time of this process and of its finished children (the workers), seconds."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -302,9 +329,7 @@ def time_split(optimizer, qpos: np.ndarray) -> tuple[float, float, list[tuple[st
 def main() -> None:
     import pipeline.optimize as optimize_module
     from pipeline import kernels
-    from pipeline.contact import build_contact_map
     from pipeline.hands import load_hand
-    from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import (
         GraspOptimizer,
         PenetrationCertificate,
@@ -313,13 +338,7 @@ def main() -> None:
         optimize_grasps,
         optimize_qpos,
     )
-    from pipeline.params import (
-        ContactParams,
-        OptimizeParams,
-        PrepareParams,
-        RankParams,
-        SampleParams,
-    )
+    from pipeline.params import OptimizeParams, RankParams, SampleParams
     from pipeline.rank import ranking_order
     from pipeline.sample import release_workers, sample_grasps
     from pipeline.sdf import portable_sdf
@@ -331,16 +350,7 @@ def main() -> None:
     params = OptimizeParams()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
-        obj = PreparedObject.load(tmp / "prepare")
-        started = time.perf_counter()
-        sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
-                                            max_approach_points=APPROACH_POINTS)
-        D = sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0)
-        sample_seconds = time.perf_counter() - started
-        contact_maps = {intent: build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
-                                                  spec=ROOT / "objects" / OBJECT / f"{intent}.json")
-                        for intent in FULL_SIZE_INTENTS}
+        obj, D, sample_seconds, contact_maps = small_d(tmp, hand)
         contact_map = contact_maps["use"]
 
         # Untimed, so that the first row does not carry the compiled kernels' compile (a

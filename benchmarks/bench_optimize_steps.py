@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_optimize import APPROACH_POINTS, FULL_SIZE_INTENTS, HAND, OBJECT, ROOT, cpu_seconds
+from benchmarks.bench_optimize import APPROACH_POINTS, FULL_SIZE_INTENTS, HAND, OBJECT, cpu_seconds, small_d
 from benchmarks.common import markdown_table, write_report
 
 TRUST_SCALE = 2.0
@@ -141,12 +141,9 @@ def step_stats(records: list[StepRecord], results: list, cpu_s: float, iteration
 
 
 def main() -> None:
-    from pipeline.contact import build_contact_map
     from pipeline.hands import load_hand
-    from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import GraspOptimizer, grasp_qpos
-    from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
-    from pipeline.sample import sample_grasps
+    from pipeline.params import OptimizeParams
     from pipeline.tasks import ContactPoints, HandGeometry
     from pipeline.threads import one_blas_thread
 
@@ -162,16 +159,12 @@ def main() -> None:
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
-        obj = PreparedObject.load(tmp / "prepare")
-        sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
-                                            max_approach_points=APPROACH_POINTS)
-        qpos = grasp_qpos(hand, sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0))
+        obj, D, _, contact_maps = small_d(tmp, hand)
+        qpos = grasp_qpos(hand, D)
         stats: dict[tuple[str, str], dict] = {}
         with one_blas_thread():
             for intent in FULL_SIZE_INTENTS:
-                contact_map = build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
-                                                spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+                contact_map = contact_maps[intent]
                 for label, variant in variants.items():
                     geometry = HandGeometry.from_hand(hand, variant)
                     contact = ContactPoints.select(contact_map, variant, 0)

@@ -14,9 +14,10 @@ Candidate: daqp as the stage calls it. Baselines, same run: every other installe
    (daqp included: what the generic layer costs), ``ROUNDS`` rounds with the backends
    alternating, every QP timed on its own. Against daqp's answer: the largest difference
    of the step, the largest constraint violation, the objective's excess.
-2. End to end: a ``GraspOptimizer`` with ``solver`` set to each backend on the first
-   ``E2E_GRASPS`` grasps of the same D, without the penetration certificate (its reruns are
-   not the QP's): CPU ms per QP solve, solves per grasp, the final L against daqp's.
+2. End to end: a ``GraspOptimizer`` with ``solver`` set to daqp and to each backend within
+   ``SLOW_FACTOR`` of it on the QPs, on the same D, without the penetration certificate
+   (its reruns are not the QP's), ``E2E_ROUNDS`` rounds alternating: CPU ms per QP solve,
+   solves per grasp, the final L against daqp's.
 
 Writes reports/benchmarks/qp_solvers.md (~5 min on 2 cores).
 Run: ``.venv/bin/python -m benchmarks.bench_qp_solvers``
@@ -33,7 +34,7 @@ from unittest import mock
 
 import numpy as np
 
-from benchmarks.bench_optimize import APPROACH_POINTS, FULL_SIZE_INTENTS, HAND, OBJECT, ROOT
+from benchmarks.bench_optimize import HAND, OBJECT, small_d
 from benchmarks.common import markdown_table, write_report
 
 CAPTURE_EVERY = 5
@@ -45,11 +46,10 @@ PILOT_QPS = 20
 SLOW_FACTOR = 5.0
 """A backend slower than this times daqp on the pilot is timed on ``SLOW_QPS`` QPs only."""
 SLOW_QPS = 120
-E2E_GRASPS = 16
-"""Grasps of the end-to-end table per backend and intent: daqp and the backends within
-``SLOW_FACTOR`` of it on that intent's QPs (a slower one cannot come near it end to end)."""
 E2E_BUDGET_S = 30.0
-"""CPU seconds after which a backend's end-to-end run stops at the next grasp."""
+"""CPU seconds after which a backend's first end-to-end round stops at the next grasp."""
+E2E_ROUNDS = 3
+"""Rounds of the end-to-end table, the backends alternating."""
 EQUALITY = 5
 """daqp's sense flag of an equality row."""
 BACKEND_OPTIONS = {"highs": {"time_limit": 1.0}}
@@ -199,56 +199,64 @@ def qp_rows(intent: str, qps: list[CapturedQP], backends: dict) -> list[list]:
 
 
 def end_to_end(hand, contact_map, sdf, qpos: np.ndarray, solvers: list[str]) -> dict[str, dict]:
-    """Per backend: the optimizer with ``solver`` = it on the rows of ``qpos`` until
-    ``E2E_BUDGET_S`` CPU seconds are spent: results and CPU seconds."""
+    """Per backend: the optimizer with ``solver`` = it on the rows of ``qpos`` (in the first
+    round until ``E2E_BUDGET_S`` CPU seconds are spent, later rounds the same grasps),
+    ``E2E_ROUNDS`` rounds with the backends alternating.
+
+    Returns:
+        {backend: {"results": its results, "cpu_s": (E2E_ROUNDS,) CPU seconds of each round}}.
+    """
     from pipeline.optimize import GraspOptimizer
     from pipeline.params import OptimizeParams
     from pipeline.tasks import ContactPoints, HandGeometry
 
-    found = {}
+    optimizers = {}
     for name in solvers:
         params = dataclasses.replace(OptimizeParams(), solver=name, certify_penetration=False)
-        optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
-                                   sdf, params)
-        optimizer.optimize(qpos[0])  # kernels and the backend's first-call costs
-        results, cpu_s = [], 0.0
-        for q in qpos:
-            start = time.process_time()
-            results.append(optimizer.optimize(q))
-            cpu_s += time.process_time() - start
-            if cpu_s > E2E_BUDGET_S:
-                break
-        found[name] = {"results": results, "cpu_s": cpu_s}
+        optimizers[name] = GraspOptimizer(HandGeometry.from_hand(hand, params),
+                                          ContactPoints.select(contact_map, params, 0), sdf, params)
+        optimizers[name].optimize(qpos[0])  # kernels and the backend's first-call costs
+    found = {name: {"results": [], "cpu_s": np.zeros(E2E_ROUNDS)} for name in solvers}
+    for round_ in range(E2E_ROUNDS):
+        for name, optimizer in optimizers.items():
+            grasps = qpos if round_ == 0 else qpos[:len(found[name]["results"])]
+            results, cpu_s = [], 0.0
+            for q in grasps:
+                start = time.process_time()
+                results.append(optimizer.optimize(q))
+                cpu_s += time.process_time() - start
+                if round_ == 0 and cpu_s > E2E_BUDGET_S:
+                    break
+            found[name]["results"], found[name]["cpu_s"][round_] = results, cpu_s
     return found
 
 
 def e2e_rows(intent: str, found: dict[str, dict]) -> list[list]:
+    """The end-to-end table's rows of one intent; column 4 is the median ratio to daqp's
+    time per QP solve over the rounds, the last column its largest."""
     reference = found["daqp"]
-    ref_solves = sum(r.iterations for r in reference["results"])
-    ref_ms = 1e3 * reference["cpu_s"] / ref_solves
+    ref_ms = reference["cpu_s"] / sum(r.iterations for r in reference["results"])
     rows = []
     for name, run in found.items():
         results = run["results"]
         solves = sum(r.iterations for r in results)
-        ms = 1e3 * run["cpu_s"] / solves
+        ms = run["cpu_s"] / solves
         ratio = np.array([r.residual / d.residual for r, d in zip(results, reference["results"])])
         rows.append([intent, name if name != "daqp" else "daqp (the stage's direct call)", len(results),
-                     f"{ms:.2f}", f"{ms / ref_ms:.2f}", f"{solves / len(results):.1f}",
+                     f"{1e3 * np.median(ms):.2f}", f"{np.median(ms / ref_ms):.2f}", f"{solves / len(results):.1f}",
                      float(np.median([r.residual for r in results])), float(np.median(ratio)),
                      f"{np.count_nonzero(np.abs(ratio - 1.0) <= 0.01)} of {len(results)}",
-                     f"{max(r.penetration_mm for r in results):.2f}"])
+                     f"{max(r.penetration_mm for r in results):.2f}",
+                     f"{(ms / ref_ms).min():.2f}-{(ms / ref_ms).max():.2f}"])
     return rows
 
 
 def main() -> None:
     import qpsolvers
 
-    from pipeline.contact import build_contact_map
     from pipeline.hands import load_hand
-    from pipeline.objects import PreparedObject, prepare_object
     from pipeline.optimize import GraspOptimizer, grasp_qpos
-    from pipeline.params import ContactParams, OptimizeParams, PrepareParams, SampleParams
-    from pipeline.sample import sample_grasps
+    from pipeline.params import OptimizeParams
     from pipeline.tasks import ContactPoints, HandGeometry
     from pipeline.threads import one_blas_thread
 
@@ -263,14 +271,9 @@ def main() -> None:
     qp_table, e2e_table, sizes = [], [], []
     with tempfile.TemporaryDirectory() as tmp, one_blas_thread():
         tmp = Path(tmp)
-        prepare_object(ROOT / "objects" / OBJECT / "mesh.obj", OBJECT, tmp / "prepare", PrepareParams())
-        obj = PreparedObject.load(tmp / "prepare")
-        sample_params = dataclasses.replace(SampleParams(), n_approach_points=APPROACH_POINTS, min_grasps=1,
-                                            max_approach_points=APPROACH_POINTS)
-        qpos = grasp_qpos(hand, sample_grasps(obj, hand, tmp / "sample", sample_params, seed=0))
-        for intent in FULL_SIZE_INTENTS:
-            contact_map = build_contact_map(obj, intent, tmp / f"contact_{intent}", ContactParams(), seed=0,
-                                            spec=ROOT / "objects" / OBJECT / f"{intent}.json")
+        obj, D, _, contact_maps = small_d(tmp, hand)
+        qpos = grasp_qpos(hand, D)
+        for intent, contact_map in contact_maps.items():
             optimizer = GraspOptimizer(HandGeometry.from_hand(hand, params), ContactPoints.select(contact_map, params, 0),
                                        obj.sdf, params)
             optimizer.optimize(qpos[0])
@@ -282,14 +285,18 @@ def main() -> None:
             qp_table += rows_of_intent
             near = [name for name in others
                     if any(row[1] == f"{name} (qpsolvers)" and float(row[4]) <= SLOW_FACTOR for row in rows_of_intent)]
-            e2e_table += e2e_rows(intent, end_to_end(hand, contact_map, obj.sdf, qpos[:E2E_GRASPS], ["daqp", *near]))
+            e2e_table += e2e_rows(intent, end_to_end(hand, contact_map, obj.sdf, qpos, ["daqp", *near]))
     fastest_qp = min((row for row in qp_table if not row[1].startswith("daqp")), key=lambda row: float(row[4]))
     fastest_e2e = min((row for row in e2e_table if not row[1].startswith("daqp")), key=lambda row: float(row[4]))
-    beaten = [row for row in e2e_table if float(row[4]) < 1.0]
-    verdict = ("Every other backend is slower than daqp end to end: the stage's default "
-               "(`OptimizeParams.solver = \"daqp\"`) stays." if not beaten else
-               "Faster than daqp end to end here: " + ", ".join(f"{row[1]} ({row[0]}, {row[4]}x)" for row in beaten)
-               + "; a case for changing `OptimizeParams.solver`'s default.")
+    # Faster in every round, on every intent: the host's drift alone does not do that.
+    others_e2e = {row[1] for row in e2e_table if not row[1].startswith("daqp")}
+    beaten = sorted(name for name in others_e2e
+                    if all(float(row[-1].split("-")[1]) < 1.0 for row in e2e_table if row[1] == name)
+                    and len([row for row in e2e_table if row[1] == name]) == len({row[0] for row in e2e_table}))
+    verdict = ("No other backend is faster than daqp in every round on both intents: the stage keeps "
+               "daqp (`OptimizeParams.solver`)." if not beaten else
+               "Faster than daqp in every round on both intents: " + ", ".join(beaten)
+               + ": a case for changing `OptimizeParams.solver`'s default.")
     write_report("qp_solvers", "optimize: QP backends for the LM step", f"""
 Object `{OBJECT}` (bundled), hand `{HAND}`, `bench_optimize`'s D ({len(qpos)} grasps), one BLAS
 thread (as the stage's workers run), {(time.perf_counter() - started) / 60:.1f} min in all.
@@ -300,7 +307,9 @@ Backends installed: daqp and {", ".join(others) or "no other"} (`pip install -e 
 Every {CAPTURE_EVERY}th QP that the warm optimizer (stage defaults) hands to daqp on the D,
 solved again by each backend; {ROUNDS} rounds with the backends alternating, every QP timed
 on its own, the median round's mean per QP. A backend more than {SLOW_FACTOR:g}x slower
-than daqp on the first {PILOT_QPS} QPs is timed on the first {SLOW_QPS} only; *x daqp*
+than daqp on the first {PILOT_QPS} QPs is timed on the first {SLOW_QPS} only. Options given:
+{"; ".join(f"{name} {options}" for name, options in BACKEND_OPTIONS.items())} (HiGHS's QP solver
+ran for minutes on single QPs without a limit; a QP it stops on is a failure). *x daqp*
 divides by the stage's daqp time on the same QPs in the same rounds. Against the stage's
 daqp answer: the largest difference of the step (any component; metres for the palm's
 translation, radians otherwise), the largest violation of a row, and the largest excess of
@@ -317,14 +326,16 @@ Of the other backends, the fastest here: {fastest_qp[1]} on the {fastest_qp[0]} 
 
 The optimizer with `OptimizeParams.solver` set to daqp (the stage's direct call) and to
 each backend within {SLOW_FACTOR:g}x of it on that intent's QPs above (through `mink.solve_ik`
-and qpsolvers; a slower one cannot come near daqp here) on the first {E2E_GRASPS} grasps of
-the D, without the penetration certificate, one warm optimizer each, stopping after the
-grasp that passes {E2E_BUDGET_S:g} CPU seconds. *L / daqp's*: median over the same grasps of
+and qpsolvers; a slower one cannot come near daqp here) on the D, without the penetration certificate, one warm optimizer each, {E2E_ROUNDS} rounds with
+the backends alternating (the first stopping after the grasp that passes {E2E_BUDGET_S:g} CPU
+seconds), the median round's time and the range of the rounds' ratios to daqp's time in
+the same round. *L / daqp's*: median over the same grasps of
 each final L divided by daqp's; different backends' answers differ within their tolerances,
 and a descent that takes a different step goes on to a different end.
 
 {markdown_table(["intent", "backend", "grasps", "CPU ms per QP solve", "x daqp", "QP solves per grasp",
-                 "median L", "median L / daqp's", "L within 1 % of daqp's", "max penetration mm"], e2e_table)}
+                 "median L", "median L / daqp's", "L within 1 % of daqp's", "max penetration mm",
+                 "x daqp, range of the rounds"], e2e_table)}
 
 Of the other backends, the fastest end to end: {fastest_e2e[1]} ({fastest_e2e[0]}) at
 {fastest_e2e[4]}x daqp's time per QP solve. {verdict}
