@@ -177,11 +177,12 @@ def time_backends(qps: list[CapturedQP], backends: dict, rounds: int) -> tuple[d
     return indices, seconds, answers
 
 
-def qp_rows(intent: str, qps: list[CapturedQP], backends: dict) -> list[list]:
+def qp_rows(intent: str, qps: list[CapturedQP], backends: dict) -> tuple[list[list], dict[str, float]]:
+    """The QP table's rows of one intent, and per backend its time per QP over daqp's."""
     indices, seconds, answers = time_backends(qps, backends, ROUNDS)
     stage = "daqp, as the stage calls it"
     reference = answers[stage]
-    rows = []
+    rows, ratios = [], {}
     for name in backends:
         index = indices[name]
         per_qp = np.median(seconds[name].mean(axis=1))
@@ -193,9 +194,10 @@ def qp_rows(intent: str, qps: list[CapturedQP], backends: dict) -> list[list]:
         violation = max((qp.violation(x) for qp, x, _ in solved), default=np.nan)
         excess = [(qp.objective(x) - qp.objective(r)) / max(abs(qp.objective(r)), 1e-300)
                   for qp, x, r in solved if r is not None]
-        rows.append([intent, name, len(index), f"{1e6 * per_qp:.0f}", f"{per_qp / theirs:.2f}", failures,
+        ratios[name] = float(per_qp / theirs)
+        rows.append([intent, name, len(index), f"{1e6 * per_qp:.0f}", f"{ratios[name]:.2f}", failures,
                      f"{step_diff:.1e}", f"{violation:.1e}", f"{max(excess, default=np.nan):.1e}"])
-    return rows
+    return rows, ratios
 
 
 def end_to_end(hand, contact_map, sdf, qpos: np.ndarray, solvers: list[str]) -> dict[str, dict]:
@@ -231,24 +233,25 @@ def end_to_end(hand, contact_map, sdf, qpos: np.ndarray, solvers: list[str]) -> 
     return found
 
 
-def e2e_rows(intent: str, found: dict[str, dict]) -> list[list]:
-    """The end-to-end table's rows of one intent; column 4 is the median ratio to daqp's
-    time per QP solve over the rounds, the last column its largest."""
+def e2e_rows(intent: str, found: dict[str, dict]) -> tuple[list[list], dict[str, np.ndarray]]:
+    """The end-to-end table's rows of one intent, and per backend its time per QP solve over
+    daqp's in each round (E2E_ROUNDS,)."""
     reference = found["daqp"]
     ref_ms = reference["cpu_s"] / sum(r.iterations for r in reference["results"])
-    rows = []
+    rows, ratios = [], {}
     for name, run in found.items():
         results = run["results"]
         solves = sum(r.iterations for r in results)
         ms = run["cpu_s"] / solves
+        ratios[name] = ms / ref_ms
         ratio = np.array([r.residual / d.residual for r, d in zip(results, reference["results"])])
         rows.append([intent, name if name != "daqp" else "daqp (the stage's direct call)", len(results),
-                     f"{1e3 * np.median(ms):.2f}", f"{np.median(ms / ref_ms):.2f}", f"{solves / len(results):.1f}",
+                     f"{1e3 * np.median(ms):.2f}", f"{np.median(ratios[name]):.2f}", f"{solves / len(results):.1f}",
                      float(np.median([r.residual for r in results])), float(np.median(ratio)),
                      f"{np.count_nonzero(np.abs(ratio - 1.0) <= 0.01)} of {len(results)}",
                      f"{max(r.penetration_mm for r in results):.2f}",
-                     f"{(ms / ref_ms).min():.2f}-{(ms / ref_ms).max():.2f}"])
-    return rows
+                     f"{ratios[name].min():.2f}-{ratios[name].max():.2f}"])
+    return rows, ratios
 
 
 def main() -> None:
@@ -263,12 +266,16 @@ def main() -> None:
     # qpsolvers turns dense matrices into sparse ones for the sparse backends, with a warning per call.
     warnings.simplefilter("ignore")
     others = sorted(name for name in qpsolvers.available_solvers if name != "daqp")
+    if not others:
+        raise SystemExit("bench_qp_solvers: qpsolvers finds no backend besides daqp; "
+                         "install them with: pip install -e '.[qp]' (make setup does)")
     backends = {"daqp, as the stage calls it": stage_daqp, "daqp (qpsolvers)": through_qpsolvers("daqp")}
     backends.update({f"{name} (qpsolvers)": through_qpsolvers(name) for name in others})
     hand = load_hand(HAND)
     params = OptimizeParams()
     started = time.perf_counter()
     qp_table, e2e_table, sizes = [], [], []
+    e2e_ratios: dict[str, list[np.ndarray]] = {}  # per backend, per intent its rounds' ratios
     with tempfile.TemporaryDirectory() as tmp, one_blas_thread():
         tmp = Path(tmp)
         obj, D, _, contact_maps = small_d(tmp, hand)
@@ -278,21 +285,25 @@ def main() -> None:
                                        obj.sdf, params)
             optimizer.optimize(qpos[0])
             qps = capture_qps(optimizer, qpos, CAPTURE_EVERY)
-            rows = np.array([len(qp.upper) for qp in qps])
+            row_counts = np.array([len(qp.upper) for qp in qps])
             sizes.append(f"{intent}: {len(qps)} QPs, {qps[0].H.shape[0]} unknowns, rows median "
-                         f"{np.median(rows):.0f} (range {rows.min()}-{rows.max()})")
-            rows_of_intent = qp_rows(intent, qps, backends)
-            qp_table += rows_of_intent
-            near = [name for name in others
-                    if any(row[1] == f"{name} (qpsolvers)" and float(row[4]) <= SLOW_FACTOR for row in rows_of_intent)]
-            e2e_table += e2e_rows(intent, end_to_end(hand, contact_map, obj.sdf, qpos, ["daqp", *near]))
+                         f"{np.median(row_counts):.0f} (range {row_counts.min()}-{row_counts.max()})")
+            rows, qp_ratios = qp_rows(intent, qps, backends)
+            qp_table += rows
+            near = [name for name in others if qp_ratios[f"{name} (qpsolvers)"] <= SLOW_FACTOR]
+            rows, ratios = e2e_rows(intent, end_to_end(hand, contact_map, obj.sdf, qpos, ["daqp", *near]))
+            e2e_table += rows
+            for name in near:
+                e2e_ratios.setdefault(name, []).append(ratios[name])
     fastest_qp = min((row for row in qp_table if not row[1].startswith("daqp")), key=lambda row: float(row[4]))
-    fastest_e2e = min((row for row in e2e_table if not row[1].startswith("daqp")), key=lambda row: float(row[4]))
+    fastest_e2e = min((row for row in e2e_table if not row[1].startswith("daqp")), key=lambda row: float(row[4]),
+                      default=None)
+    fastest_line = (f"Of the other backends, the fastest end to end: {fastest_e2e[1]} ({fastest_e2e[0]}) at "
+                    f"{fastest_e2e[4]}x daqp's time per QP solve." if fastest_e2e else
+                    f"No other backend came within {SLOW_FACTOR:g}x of daqp on the QPs.")
     # Faster in every round, on every intent: the host's drift alone does not do that.
-    others_e2e = {row[1] for row in e2e_table if not row[1].startswith("daqp")}
-    beaten = sorted(name for name in others_e2e
-                    if all(float(row[-1].split("-")[1]) < 1.0 for row in e2e_table if row[1] == name)
-                    and len([row for row in e2e_table if row[1] == name]) == len({row[0] for row in e2e_table}))
+    beaten = sorted(name for name, per_intent in e2e_ratios.items()
+                    if len(per_intent) == len(contact_maps) and max(r.max() for r in per_intent) < 1.0)
     verdict = ("No other backend is faster than daqp in every round on both intents: the stage keeps "
                "daqp (`OptimizeParams.solver`)." if not beaten else
                "Faster than daqp in every round on both intents: " + ", ".join(beaten)
@@ -337,8 +348,7 @@ and a descent that takes a different step goes on to a different end.
                  "median L", "median L / daqp's", "L within 1 % of daqp's", "max penetration mm",
                  "x daqp, range of the rounds"], e2e_table)}
 
-Of the other backends, the fastest end to end: {fastest_e2e[1]} ({fastest_e2e[0]}) at
-{fastest_e2e[4]}x daqp's time per QP solve. {verdict}
+{fastest_line} {verdict}
 """)
 
 
