@@ -337,7 +337,6 @@ def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float,
                              + (radii[1] * radii[2]) ** 1.6) / 3) ** (1 / 1.6)
         return radii * _fibonacci_sphere(_count(area, per_cm2))
     if geom_type in (CAPSULE, CYLINDER):
-        side_area = 2 * np.pi * r * 2 * h
         rings = max(2, int(np.ceil(2 * h * 100 * np.sqrt(per_cm2))) + 1)
         around = max(4, int(np.ceil(2 * np.pi * r * 100 * np.sqrt(per_cm2))))
         angle = 2 * np.pi * np.arange(around) / around
@@ -345,7 +344,6 @@ def sample_geom_surface(geom_type: int, size: np.ndarray, per_cm2: float,
         side = np.stack([np.repeat(r * np.cos(angle)[None], rings, 0).ravel(),
                          np.repeat(r * np.sin(angle)[None], rings, 0).ravel(),
                          np.repeat(z[:, None], around, 1).ravel()], axis=1)
-        del side_area
         if geom_type == CAPSULE:
             ball = r * _fibonacci_sphere(_count(4 * np.pi * r * r, per_cm2))
             ball[:, 2] += np.where(ball[:, 2] >= 0, h, -h)
@@ -1261,7 +1259,6 @@ class PenetrationTask(_ResidualTask):
                 "thumb": (dist[probe_end:], grad[probe_end:]) if thumb_near else None}
 
     def _evaluate(self, configuration):
-        hand = self.hand
         queries = self.object_queries(configuration)
         samples_idx, samples = queries["samples_idx"], queries["samples"]
         dist, grad = queries["dist"], queries["grad"]
