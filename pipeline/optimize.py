@@ -116,6 +116,9 @@ class GraspResult:
         converged: True if it stopped on the tolerance, False on the iteration limit.
         penetration_certified: True where :class:`PenetrationCertificate` proves the
             result within the depth bound, False where it cannot, None without one.
+        penetration_rerun: True where the certificate could not prove the first descent's
+            result and the descent was run again with every step proven
+            (:meth:`GraspOptimizer._certified`).
     """
 
     qpos: np.ndarray
@@ -127,6 +130,7 @@ class GraspResult:
     penetration_mm: float
     converged: bool
     penetration_certified: bool | None = None
+    penetration_rerun: bool = False
 
 
 def _initial_of(result: GraspResult) -> dict[str, Any]:
@@ -482,7 +486,7 @@ class GraspOptimizer:
                 if certificate.holds(start):
                     again = self._levenberg_marquardt(start, certify_steps=True)
                     result = dataclasses.replace(again, iterations=result.iterations + again.iterations,
-                                                 **_initial_of(result))
+                                                 penetration_rerun=True, **_initial_of(result))
                     ok = certificate.holds(result.qpos)
             checked.append(dataclasses.replace(result, penetration_certified=bool(ok)))
         return checked
@@ -951,8 +955,9 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
         ``l_grasp_initial``, ``reached_initial`` (attractive points within reach of the
         input grasp), ``iterations``, ``penetration_mm``, ``converged``,
         ``penetration_certified`` (1 where :class:`PenetrationCertificate` proves the
-        depth bound; with ``certify_penetration``) and the input's ``contact_energy`` (and
-        other input scores) carried over.
+        depth bound; with ``certify_penetration``), ``penetration_rerun`` (1 where the
+        descent was run again under the certificate; with it) and the input's
+        ``contact_energy`` (and other input scores) carried over.
 
     Raises:
         StageError: D is empty.
@@ -984,6 +989,7 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
     })
     if certificate is not None:
         scores["penetration_certified"] = np.array([bool(r.penetration_certified) for r in results], dtype=float)
+        scores["penetration_rerun"] = np.array([r.penetration_rerun for r in results], dtype=float)
     optimized = dataclasses.replace(
         grasps, intent=getattr(contact_map, "intent", grasps.intent), palm_pos=palm_pos,
         palm_quat=palm_quat, joints=joints, dofs=hand.dofs_from_joints(joints), scores=scores,
@@ -1005,6 +1011,8 @@ def optimize_grasps(obj: Any, contact_map: Any, grasps: GraspSet, hand: Any, out
         "max_penetration_mm": float(scores["penetration_mm"].max()),
         "penetration_uncertified": (int(np.count_nonzero(scores["penetration_certified"] == 0.0))
                                     if certificate is not None else None),
+        "penetration_reruns": (int(np.count_nonzero(scores["penetration_rerun"]))
+                               if certificate is not None else None),
     })
     log.info("optimized %d grasps of %s/%s in %.1f s (%.1f grasps/s); L_grasp decreased on %.0f %%",
              len(optimized), grasps.object, hand.name, elapsed, len(optimized) / elapsed,

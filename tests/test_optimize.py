@@ -111,6 +111,8 @@ def test_penetration_at_most_two_millimetres(optimized):
 
     assert optimized.result.scores["penetration_mm"].max() <= 2.0
     assert np.all(optimized.result.scores["penetration_certified"] == 1.0)
+    summary = json.loads((optimized.out / "optimize.json").read_text())
+    assert summary["penetration_reruns"] == int(optimized.result.scores["penetration_rerun"].sum())
     dense = dense_penetration_mm(optimized.hand, optimized.mug, grasp_qpos(optimized.hand, optimized.result))
     assert dense.max() <= 2.0, np.sort(dense)[-5:]
 
@@ -563,7 +565,7 @@ def test_a_descent_the_samples_let_too_deep_is_run_again_under_the_certificate()
         scene.model.qpos0[None])[0]
     assert sampled.penetration_certified is None and sampled.penetration_mm <= 2.0
     assert plate_edge_depth_mm(scene, sampled.qpos) > 2.0
-    assert proven.penetration_certified
+    assert proven.penetration_certified and proven.penetration_rerun
     assert plate_edge_depth_mm(scene, proven.qpos) <= 2.0
     assert dense_penetration_mm(scene.hand, scene.obj, proven.qpos[None], samples_per_cm2=400.0)[0] <= 2.0
     assert proven.l_grasp < proven.l_grasp_initial
