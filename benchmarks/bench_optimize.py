@@ -24,6 +24,7 @@ Run as ``.venv/bin/python -m benchmarks.bench_optimize``.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import itertools
 import multiprocessing
@@ -166,6 +167,23 @@ def optimize_in_chunks(optimizer, qpos: np.ndarray, chunk: int = 16) -> list:
     """``optimizer.optimize_all`` on ``chunk`` rows of ``qpos`` (M, nq) at a time, as a worker
     of the stage gets them (the certificate checks a chunk's descents in one call)."""
     return [result for i in range(0, len(qpos), chunk) for result in optimizer.optimize_all(qpos[i:i + chunk])]
+
+
+@contextlib.contextmanager
+def cpu_in(instance, method: str):
+    """Times ``instance.method`` while the block runs: yields a one-item list that every
+    call adds its process CPU seconds to."""
+    function, spent = getattr(instance, method), [0.0]
+
+    def timed(*args, **kwargs):
+        start = time.process_time()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            spent[0] += time.process_time() - start
+
+    with mock.patch.object(instance, method, timed):
+        yield spent
 
 
 def recheck_deepest(hand, obj, qpos: np.ndarray, dense_mm: np.ndarray) -> np.ndarray:
@@ -390,7 +408,9 @@ def main() -> None:
         start, cpu = time.perf_counter(), cpu_seconds()
         threaded_results = optimize_in_chunks(warm, all_qpos)
         threaded_seconds, threaded_cpu = time.perf_counter() - start, cpu_seconds() - cpu
-        with one_blas_thread():
+        # The certificate's own checks, timed inside this run (its share needs no second run
+        # on another hour of the host).
+        with one_blas_thread(), cpu_in(certificate, "holds_all") as certificate_cpu:
             start, cpu = time.perf_counter(), cpu_seconds()
             warm_results = optimize_in_chunks(warm, all_qpos)
             warm_seconds, warm_cpu = time.perf_counter() - start, cpu_seconds() - cpu
@@ -635,9 +655,13 @@ cores for Allegro.
   {RECHECK_FROM_MM:g} mm on it are measured again at {RECHECK_SAMPLES_PER_CM2:g} per cm^2 (1 mm apart; the stage's
   rows only). Neither is a proof: the stage's certificate (`optimize.PenetrationCertificate`,
   `OptimizeParams.certify_penetration`) proves each grasp within 2 mm on the whole of both
-  surfaces, and a descent it cannot prove is run again under it. What the certificate costs,
-  this run: {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x the time" for intent in FULL_SIZE_INTENTS)}
-  of the optimizer without it. Without the guard points and edge samples a part sinks deeper
+  surfaces, and a descent it cannot prove is run again under it (`penetration_rerun`):
+  {", ".join(f"{intent} {int(full_defaults[intent][0].scores['penetration_rerun'].sum())} of {len(full_D)}" for intent in FULL_SIZE_INTENTS)}
+  descents here. Timed inside one run, its checks took {100 * certificate_cpu[0] / warm_cpu:.1f} % of the warm
+  optimizer's CPU time (1 BLAS thread, the small D above, intent `{FULL_SIZE_INTENTS[0]}`; descents run
+  again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). The full-size rows with and without it are
+  separate runs, between which the host's speed alone moves identical work by up to 20 %:
+  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x the time" for intent in FULL_SIZE_INTENTS)} with it, this run. Without the guard points and edge samples a part sinks deeper
   between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
   (both without the certificate).
 
