@@ -660,8 +660,8 @@ cores for Allegro.
   descents here. Timed inside one run, its checks took {100 * certificate_cpu[0] / warm_cpu:.1f} % of the warm
   optimizer's CPU time (1 BLAS thread, the small D above, intent `{FULL_SIZE_INTENTS[0]}`; descents run
   again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). The full-size rows with and without it are
-  separate runs, between which the host's speed alone moves identical work by up to 20 %:
-  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x the time" for intent in FULL_SIZE_INTENTS)} with it, this run. Without the guard points and edge samples a part sinks deeper
+  separate runs, and the host's speed changes between them: they took
+  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run. Without the guard points and edge samples a part sinks deeper
   between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
   (both without the certificate).
 
