@@ -45,9 +45,29 @@ def markdown_table(header: list[str], rows: list[list[object]]) -> str:
     return "\n".join(lines)
 
 
+def rerun_command(argv: list[str] | None = None) -> str:
+    """The command line that runs this benchmark again from the repository root.
+
+    Python gives a module started with ``-m`` (as ``make bench`` and the README start every
+    benchmark) the absolute path of its file as ``argv[0]``: a path into whichever clone ran
+    it, and a command that fails with ModuleNotFoundError when typed as written. A file of
+    this package is therefore written as ``python -m benchmarks.<name>``.
+
+    Args:
+        argv: the command's arguments, ``sys.argv`` if None.
+    """
+    argv = list(sys.argv if argv is None else argv)
+    script = Path(argv[0]) if argv else Path()
+    if script.suffix == ".py" and script.resolve().parent == Path(__file__).resolve().parent:
+        head = ["-m", f"benchmarks.{script.stem}"]
+    else:
+        head = argv[:1]
+    return " ".join([Path(sys.executable).name, *head, *argv[1:]])
+
+
 def write_report(name: str, title: str, body: str) -> Path:
     """Writes reports/benchmarks/<name>.md with the command line and machine; returns its path."""
-    command = " ".join([Path(sys.executable).name, *sys.argv])
+    command = rerun_command()
     text = (f"# {title}\n\n"
             f"- command: `{command}`\n"
             f"- machine: {machine_description()}\n"
