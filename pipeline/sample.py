@@ -517,7 +517,10 @@ def mesh_lattice_points(mesh: Any, spacing: float) -> tuple[np.ndarray, float]:
         node = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
         iu, iv = node // nv[face] + 0.5, node % nv[face] + 0.5
         grid = a[face] + (iu * du[face])[:, None] * e1[face] + (iv * dv[face])[:, None] * e2[face]
-        chunks.append(closest_point_on_triangles(grid, a[face], b[face], c[face])[0])
+        if sample_kernels.AVAILABLE:
+            chunks.append(sample_kernels.closest_points_of_pairs(grid, a[face], b[face], c[face]))
+        else:
+            chunks.append(closest_point_on_triangles(grid, a[face], b[face], c[face])[0])
     return np.concatenate(chunks), cover
 
 

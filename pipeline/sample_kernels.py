@@ -17,10 +17,10 @@ import math
 
 import numpy as np
 
-from pipeline.kernels import AVAILABLE, _compile
+from pipeline.kernels import AVAILABLE, _compile, closest_on_corners
 
-__all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "forward_kinematics", "grid_channels",
-           "posed_group_points",
+__all__ = ["AVAILABLE", "ball_box_hits", "cell_lists", "cell_slack", "closest_points_of_pairs", "forward_kinematics",
+           "grid_channels", "posed_group_points",
            "scatter_extreme"]
 
 
@@ -56,6 +56,24 @@ def cell_slack(coords):
             total += wx * wy * wz * math.sqrt(dx * dx + dy * dy + dz * dz)
         slack[i] = total
     return slack
+
+
+@_compile
+def closest_points_of_pairs(points, a, b, c):
+    """(N, 3): the closest point of triangle (a[i], b[i], c[i]) to points[i], each (N, 3).
+
+    ``pipeline.sdf.closest_point_on_triangles`` of row-wise pairs in one loop
+    (``kernels.closest_on_corners``: Ericson's regions in the same precedence, dot products
+    summed x, y, z), which :func:`pipeline.sample.mesh_lattice_points` runs on the ~0.5
+    million grid-cell centres of the certificate's finest object cover (0.74 of its 1.25 s
+    build on the mug in numpy). Agrees with numpy to rounding (tests/test_sample.py).
+    """
+    out = np.empty((len(points), 3))
+    for i in range(len(points)):
+        x, y, z, _ = closest_on_corners(points[i, 0], points[i, 1], points[i, 2], a[i, 0], a[i, 1], a[i, 2],
+                                        b[i, 0], b[i, 1], b[i, 2], c[i, 0], c[i, 1], c[i, 2])
+        out[i, 0], out[i, 1], out[i, 2] = x, y, z
+    return out
 
 
 @_compile

@@ -810,6 +810,29 @@ def test_mesh_lattice_covers_the_surface(prepared):
     assert gap.max() <= radius + 1e-12
 
 
+@pytest.mark.skipif(not sample_kernels.AVAILABLE, reason="numba is not installed")
+def test_compiled_lattice_equals_the_numpy_pass(prepared, monkeypatch):
+    """The compiled projection of the skinny triangles' cell centres gives numpy's closest
+    points to rounding: on random (point, triangle) pairs with every Ericson region hit, and
+    in the whole lattice of a real mesh at the certificate's finest spacing (same points,
+    same radius)."""
+    from pipeline.sdf import closest_point_on_triangles
+
+    rng = np.random.default_rng(11)
+    a, b, c = (rng.normal(size=(20_000, 3)) for _ in range(3))
+    c[:500] = a[:500] + 1e-9 * rng.normal(size=(500, 3))  # slivers
+    points = rng.normal(scale=2.0, size=(20_000, 3))
+    reference, features = closest_point_on_triangles(points, a, b, c)
+    assert set(np.unique(features)) == set(range(7))
+    np.testing.assert_allclose(sample_kernels.closest_points_of_pairs(points, a, b, c), reference, rtol=0, atol=1e-12)
+
+    compiled, radius = mesh_lattice_points(prepared.mesh, 0.0004)
+    monkeypatch.setattr(sample_kernels, "AVAILABLE", False)
+    numpy_points, numpy_radius = mesh_lattice_points(prepared.mesh, 0.0004)
+    assert radius == numpy_radius and compiled.shape == numpy_points.shape
+    np.testing.assert_allclose(compiled, numpy_points, rtol=0, atol=1e-13)  # 0.1 picometre
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("hand_name", HANDS)
 def test_final_check_bounds_the_true_depth(prepared, hand_name):
