@@ -70,6 +70,10 @@ measure is ~4x slower per grasp, too slow for all of a full-size D)."""
 SCREEN_SHARE = 0.1
 """Share of D, lowest L first, that the screen (the loosest stop's run) hands on to be
 optimized again from where it stopped, at the default tolerance."""
+HOST_PROBE_GRASPS = 48
+"""Grasps of the small D that the warm optimizer solves again just before each full-size
+row (one BLAS thread, ~1-2 s): the same work every time, so its rate per CPU-second tracks
+the shared host's speed from row to row."""
 CULL_ROUNDS = 3
 """Rounds of the cell-cull A/B: the warm optimizer with the penetration task's cull of hand
 samples by their grid cell (``ObjectSDF.cell_minima``) and without it, alternating, so that
@@ -250,6 +254,16 @@ def small_d(tmp: Path, hand) -> tuple:
                                               spec=ROOT / "objects" / OBJECT / f"{intent}.json")
                     for intent in FULL_SIZE_INTENTS}
     return obj, D, sample_seconds, contact_maps
+
+
+def host_speed(optimizer, qpos: np.ndarray) -> float:
+    """Grasps per CPU-second of the warm ``optimizer`` on ``qpos`` (M, nq), one BLAS thread."""
+    from pipeline.threads import one_blas_thread
+
+    with one_blas_thread():
+        start = time.process_time()
+        optimize_in_chunks(optimizer, qpos)
+        return len(qpos) / (time.process_time() - start)
 
 
 def cpu_seconds() -> float:
@@ -532,7 +546,9 @@ def main() -> None:
         unguarded = dataclasses.replace(uncertified, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
         full_variants = {"stage": ("", params), "uncertified": (", without the certificate", uncertified),
                          "unguarded": (", without the certificate, guard points or edge samples", unguarded)}
+        probes = {}  # (intent, kind) -> the host probe's grasps per CPU-second just before
         for (kind, (label, variant)), intent in itertools.product(full_variants.items(), FULL_SIZE_INTENTS):
+            probes[intent, kind] = host_speed(warm, all_qpos[:HOST_PROBE_GRASPS])
             start, cpu = time.perf_counter(), cpu_seconds()
             full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}_{kind}",
                                    variant, seed=0, workers=2)
@@ -549,7 +565,7 @@ def main() -> None:
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
                               f"{100 * np.mean(dense > 2.0):.1f} %", recheck,
                               "-" if certified is None else f"{int(certified.sum())} of {len(certified)}",
-                              "met" if len(full_D) / seconds >= 50 else "not met"])
+                              "met" if len(full_D) / seconds >= 50 else "not met", probes[intent, kind]])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
                 full_defaults[intent] = (full, seconds)
@@ -642,8 +658,14 @@ cores for Allegro.
                  "mean iterations", "L_grasp decreased", "max penetration mm",
                  "dense depth mm: median / p90 / max", "dense depth > 2 mm",
                  f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm",
-                 "proven within 2 mm (certificate)", "goal >= 50 grasps/s"],
+                 "proven within 2 mm (certificate)", "goal >= 50 grasps/s",
+                 "host probe: grasps per CPU-s just before"],
                 full_rows)}
+
+  *Host probe*: the warm optimizer above on {HOST_PROBE_GRASPS} grasps of the small D, one BLAS
+  thread, just before the row: the same work each time, so it shows the shared host's speed
+  per row ({min(probes.values()):.1f}-{max(probes.values()):.1f} grasps per CPU-second this run,
+  {max(probes.values()) / min(probes.values()):.2f}x apart).
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
   samples at {params.hand_samples_per_cm2:g} per cm^2 (box edges every {1e3 * params.hand_edge_spacing_m:g} mm) inside the object, and the
@@ -661,7 +683,8 @@ cores for Allegro.
   optimizer's CPU time (1 BLAS thread, the small D above, intent `{FULL_SIZE_INTENTS[0]}`; descents run
   again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). The full-size rows with and without it are
   separate runs, and the host's speed changes between them: they took
-  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run. Without the guard points and edge samples a part sinks deeper
+  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run
+  ({", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage'] * probes[intent, 'stage'] / probes[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)} with each row's time scaled by its host probe). Without the guard points and edge samples a part sinks deeper
   between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
   (both without the certificate).
 
