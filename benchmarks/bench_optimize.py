@@ -665,7 +665,9 @@ cores for Allegro.
   *Host probe*: the warm optimizer above on {HOST_PROBE_GRASPS} grasps of the small D, one BLAS
   thread, just before the row: the same work each time, so it shows the shared host's speed
   per row ({min(probes.values()):.1f}-{max(probes.values()):.1f} grasps per CPU-second this run,
-  {max(probes.values()) / min(probes.values()):.2f}x apart).
+  {max(probes.values()) / min(probes.values()):.2f}x apart). It samples a second or two of a host
+  whose speed changes within a row's minute, so it shows how far the rows' hours differ; it
+  does not correct a row for them.
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
   samples at {params.hand_samples_per_cm2:g} per cm^2 (box edges every {1e3 * params.hand_edge_spacing_m:g} mm) inside the object, and the
@@ -683,8 +685,7 @@ cores for Allegro.
   optimizer's CPU time (1 BLAS thread, the small D above, intent `{FULL_SIZE_INTENTS[0]}`; descents run
   again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). The full-size rows with and without it are
   separate runs, and the host's speed changes between them: they took
-  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run
-  ({", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage'] * probes[intent, 'stage'] / probes[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)} with each row's time scaled by its host probe). Without the guard points and edge samples a part sinks deeper
+  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run. Without the guard points and edge samples a part sinks deeper
   between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
   (both without the certificate).
 
