@@ -72,8 +72,10 @@ SCREEN_SHARE = 0.1
 optimized again from where it stopped, at the default tolerance."""
 HOST_PROBE_GRASPS = 48
 """Grasps of the small D that the warm optimizer solves again just before each full-size
-row (one BLAS thread, ~1-2 s): the same work every time, so its rate per CPU-second tracks
-the shared host's speed from row to row."""
+row (one BLAS thread, ~1-2 s): the same work every time, so its rate per CPU-second shows
+how far the shared host's speed moves within a run. A second or two does not stand for a
+row's minute (the b1ae597 run: a probe at 0.59x before a row that ran 1.11x faster), so the
+report gives the spread and corrects no row by it."""
 CULL_ROUNDS = 3
 """Rounds of the cell-cull A/B: the warm optimizer with the penetration task's cull of hand
 samples by their grid cell (``ObjectSDF.cell_minima``) and without it, alternating, so that
