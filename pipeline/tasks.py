@@ -741,7 +741,8 @@ class ContactTask(_ResidualTask):
         ``candidate_margin_m`` m from it: a pair that can be a point's nearest part within
         reach there is kept (see :meth:`_refresh_candidates`), so the culling changes no
         result. The two latest candidate sets are kept: an LM step refused at a trial point
-        goes back to the previous one, and the next trial lies between them.
+        goes back to the previous one, and the next trial lies between them. At a zero
+        margin (the default) the candidates are those of this configuration alone.
 
         Returns:
             index: (P,) contact points whose nearest part is within reach (SDF < reach).
@@ -749,6 +750,11 @@ class ContactTask(_ResidualTask):
             column: (P,) index into ``hand.geom_ids`` of that part.
             grad: (P, 3) its outward unit gradient at the point.
         """
+        if kernels.AVAILABLE and self.margin == 0.0:
+            # At a zero margin every configuration refreshes and the kept pairs are each
+            # point's nearest part: no candidate set to keep or evaluate again.
+            point, column, values = self._compiled_pairs(data)
+            return kernels.nearest_of_pairs(values, point, column, self.reach)
         candidates = next((c for c in self._candidates if not self._moved_since(c, data)), None)
         if candidates is None:
             # The refresh evaluates the kept pairs at this configuration already.
@@ -800,10 +806,7 @@ class ContactTask(_ResidualTask):
         margin = self.margin
         if kernels.AVAILABLE:
             # The same culling as below, one compiled pass per point.
-            point, column, values = kernels.candidate_pairs(
-                data.geom_xpos, data.geom_xmat, hand.geom_ids, self._geom_types, self._geom_sizes,
-                self._seg_axis, self._seg_half, self._seg_radius, *self._clusters, self.contact.points,
-                self.reach, margin)
+            point, column, values = self._compiled_pairs(data)
             geoms = np.take(hand.geom_ids, column)
             candidates = _CandidatePairs(
                 point=point, column=column, reference_pos=data.geom_xpos[hand.geom_ids].copy(),
@@ -832,6 +835,14 @@ class ContactTask(_ResidualTask):
         candidates.pairs = GeomPairs(hand.model, geoms[keep], points[keep])
         self._segment_points(candidates)
         return candidates, np.column_stack([dist[keep], grad[keep]])
+
+    def _compiled_pairs(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``kernels.candidate_pairs`` at this configuration: point (K,), column (K,), values (K, 4)."""
+        hand = self.hand
+        return kernels.candidate_pairs(
+            data.geom_xpos, data.geom_xmat, hand.geom_ids, self._geom_types, self._geom_sizes,
+            self._seg_axis, self._seg_half, self._seg_radius, *self._clusters, self.contact.points,
+            self.reach, self.margin)
 
     @staticmethod
     def _segment_points(candidates: "_CandidatePairs") -> None:

@@ -330,14 +330,16 @@ def test_attraction_tolerance_band_is_satisfied_contact():
     assert checked_band > 5 and checked_out > 5, (checked_band, checked_out)
 
 
+@pytest.mark.parametrize("margin_m", [0.0, 0.01])
 @pytest.mark.parametrize("hand_name", HANDS)
-def test_nearest_parts_are_exact_and_independent_of_history(hand_name):
+def test_nearest_parts_are_exact_and_independent_of_history(hand_name, margin_m):
     """The culled nearest-part search equals the dense one (every part against every
     point, first part on ties) for the points within reach, lists no other point, and
-    gives the same answer, bitwise, at a configuration whatever was evaluated before
-    (candidate refreshes, reuse, two cached candidate sets)."""
+    gives the same answer, bitwise, at a configuration whatever was evaluated before:
+    found afresh at every configuration (margin 0, the default) or from candidate pairs
+    (refreshes, reuse, two cached candidate sets)."""
     hand = load_hand(hand_name)
-    params = OptimizeParams()
+    params = dataclasses.replace(OptimizeParams(), candidate_margin_m=margin_m)
     rng, geometry, kinematics, configuration, qpos, _ = setup(hand, params, 0.01, 7)
     contact = ContactPoints.select(sphere_contact_map(2048, np.random.default_rng(8)), params, 0)
 
@@ -398,7 +400,7 @@ def test_compiled_candidate_refresh_keeps_the_numpy_pairs(hand_name, monkeypatch
     with its distances and gradients to rounding: hands near, touching and 3 cm off the
     sphere, contact points of both labels (their own reaches)."""
     hand = load_hand(hand_name)
-    params = OptimizeParams()
+    params = dataclasses.replace(OptimizeParams(), candidate_margin_m=0.01)
     contact = ContactPoints.select(sphere_contact_map(2048, np.random.default_rng(2)), params, 0)
     kept = 0
     for seed, gap in enumerate((-0.004, 0.0, 0.004, 0.012, 0.03)):
