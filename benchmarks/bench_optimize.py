@@ -17,7 +17,8 @@ intents, and the L_grasp goal checked on Barrett's and human20's full-size D too
 stopping tolerances on that D, and a screen on the loosest: what they save against which
 grasps they rank on top. And where one QP solve's time goes: the compiled kernels, daqp and
 MuJoCo against the Python around them, which bounds what removing that Python could gain;
-and what the cull of hand samples by their grid cell saves, with it and without it alternating.
+and what the cull of hand samples by their grid cell and finding nearest parts afresh at every
+configuration save, each against its alternative, alternating.
 Run as ``.venv/bin/python -m benchmarks.bench_optimize``.
 """
 
@@ -76,10 +77,12 @@ row (one BLAS thread, ~1-2 s): the same work every time, so its rate per CPU-sec
 how far the shared host's speed moves within a run. A second or two does not stand for a
 row's minute (the b1ae597 run: a probe at 0.59x before a row that ran 1.11x faster), so the
 report gives the spread and corrects no row by it."""
-CULL_ROUNDS = 3
-"""Rounds of the cell-cull A/B: the warm optimizer with the penetration task's cull of hand
-samples by their grid cell (``ObjectSDF.cell_minima``) and without it, alternating, so that
-the host's drift falls on both alike."""
+AB_ROUNDS = 3
+"""Rounds of each A/B on the warm optimizer (the cell cull of hand samples, the candidate
+margin): both variants alternating, so that the host's drift falls on both alike."""
+AB_CANDIDATE_MARGIN_M = 0.01
+"""The candidate margin that the default (0: each point's nearest part found afresh at
+every configuration) is measured against: the default until 696725a."""
 
 
 class FixedResidual:
@@ -274,36 +277,69 @@ def cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def cull_ab(optimizer, sdf, qpos: np.ndarray, rounds: int) -> tuple[float, float, bool]:
-    """The warm ``optimizer`` on every configuration of ``qpos`` (M, nq), one BLAS thread,
-    ``rounds`` times with the penetration task's cell cull and without it (``sdf``'s cell
-    bound made -inf, so every sample of a near geom is queried), alternating.
+def alternating_ab(variants: dict, qpos: np.ndarray, rounds: int) -> tuple[dict[str, float], bool]:
+    """Each named variant, a (warm optimizer, context factory) pair, on every configuration
+    of ``qpos`` (M, nq) inside its context, one BLAS thread, ``rounds`` times, alternating.
 
     Returns:
-        (median CPU ms per QP solve with the cull, the same without it, whether every
-        result (qpos, L, depth, iterations) is bitwise the same both ways).
+        (median CPU ms per QP solve of each variant, whether every result (qpos, L, depth,
+        iterations) is bitwise the same for all of them).
     """
     from pipeline.threads import one_blas_thread
 
-    never = np.full(len(sdf.cell_minima()), -np.inf)
-    per_solve: dict[bool, list[float]] = {True: [], False: []}
-    found: dict[bool, list] = {}
+    per_solve: dict[str, list[float]] = {name: [] for name in variants}
+    found: dict[str, np.ndarray] = {}
     with one_blas_thread():
-        for _, cull in itertools.product(range(rounds), (True, False)):
-            with mock.patch.object(sdf, "cell_minima", (lambda: never) if not cull else sdf.cell_minima), \
-                    mock.patch.object(sdf, "grid_lower_bound", (lambda points: np.full(len(points), -np.inf))
-                                      if not cull else sdf.grid_lower_bound):
+        for _, name in itertools.product(range(rounds), variants):
+            optimizer, context = variants[name]
+            with context():
                 start = time.process_time()
                 results = [optimizer.optimize(q) for q in qpos]
                 seconds = time.process_time() - start
-            per_solve[cull].append(1e3 * seconds / sum(r.iterations for r in results))
-            found[cull] = results
+            per_solve[name].append(1e3 * seconds / sum(r.iterations for r in results))
+            found[name] = np.array([np.concatenate([r.qpos, [r.residual, r.penetration_mm, r.iterations]])
+                                    for r in results])
+    records = list(found.values())
+    return ({name: float(np.median(times)) for name, times in per_solve.items()},
+            all(np.array_equal(records[0], other) for other in records[1:]))
 
-    def record(results: list) -> np.ndarray:
-        return np.array([np.concatenate([r.qpos, [r.residual, r.penetration_mm, r.iterations]]) for r in results])
 
-    return (float(np.median(per_solve[True])), float(np.median(per_solve[False])),
-            bool(np.array_equal(record(found[True]), record(found[False]))))
+def cull_ab(optimizer, sdf, qpos: np.ndarray, rounds: int) -> tuple[float, float, bool]:
+    """:func:`alternating_ab` of the warm ``optimizer`` with the penetration task's cell cull
+    and without it (``sdf``'s cell bound made -inf, so every sample of a near geom is queried).
+
+    Returns:
+        (median CPU ms per QP solve with the cull, the same without it, results bitwise the same).
+    """
+    never = np.full(len(sdf.cell_minima()), -np.inf)
+
+    def no_cull() -> contextlib.ExitStack:
+        stack = contextlib.ExitStack()
+        stack.enter_context(mock.patch.object(sdf, "cell_minima", lambda: never))
+        stack.enter_context(mock.patch.object(sdf, "grid_lower_bound", lambda points: np.full(len(points), -np.inf)))
+        return stack
+
+    times, same = alternating_ab({"cull": (optimizer, contextlib.nullcontext), "no cull": (optimizer, no_cull)},
+                                 qpos, rounds)
+    return times["cull"], times["no cull"], same
+
+
+def margin_ab(geometry, contact, sdf, params, qpos: np.ndarray, rounds: int) -> tuple[float, float, bool]:
+    """:func:`alternating_ab` of warm optimizers at ``params``' candidate margin and at
+    :data:`AB_CANDIDATE_MARGIN_M`.
+
+    Returns:
+        (median CPU ms per QP solve at params' margin, the same at the other, results bitwise the same).
+    """
+    from pipeline.optimize import GraspOptimizer
+
+    variants = {}
+    for margin in (params.candidate_margin_m, AB_CANDIDATE_MARGIN_M):
+        optimizer = GraspOptimizer(geometry, contact, sdf, dataclasses.replace(params, candidate_margin_m=margin))
+        optimizer.optimize(qpos[0])
+        variants[margin] = (optimizer, contextlib.nullcontext)
+    times, same = alternating_ab(variants, qpos, rounds)
+    return times[params.candidate_margin_m], times[AB_CANDIDATE_MARGIN_M], same
 
 
 def time_split(optimizer, qpos: np.ndarray) -> tuple[float, float, list[tuple[str, float, float]]]:
@@ -482,13 +518,14 @@ def main() -> None:
                 and np.array_equal([r.penetration_mm for r in warm_results], runs[2].scores["penetration_mm"]))
 
         # Where a QP solve's time goes, per intent, on the same warm problem.
-        split, culled = {}, {}
+        split, culled, margins = {}, {}, {}
         for intent in FULL_SIZE_INTENTS:
-            split_optimizer = GraspOptimizer(geometry, ContactPoints.select(contact_maps[intent], params, 0),
-                                             obj.sdf, params)
+            intent_contact = ContactPoints.select(contact_maps[intent], params, 0)
+            split_optimizer = GraspOptimizer(geometry, intent_contact, obj.sdf, params)
             split_optimizer.optimize(all_qpos[0])
             split[intent] = time_split(split_optimizer, all_qpos)
-            culled[intent] = cull_ab(split_optimizer, obj.sdf, all_qpos, CULL_ROUNDS)
+            culled[intent] = cull_ab(split_optimizer, obj.sdf, all_qpos, AB_ROUNDS)
+            margins[intent] = margin_ab(geometry, intent_contact, obj.sdf, params, all_qpos, AB_ROUNDS)
 
         # Baseline: the same objective with scipy, on the first grasps of D.
         optimizer = GraspOptimizer(geometry, contact, obj.sdf, params)
@@ -768,13 +805,27 @@ The largest timed callees, intent `{FULL_SIZE_INTENTS[0]}`:
 The penetration task uses only the hand samples within its margin; a grid cell's least node
 distance bounds every interpolated distance in the cell from below, so a sample whose cell
 lies beyond the margin + 2 mm is left out before interpolating it (`ObjectSDF.cell_minima`).
-Without it every sample of a geom near the object is interpolated. {CULL_ROUNDS} rounds each way,
+Without it every sample of a geom near the object is interpolated. {AB_ROUNDS} rounds each way,
 alternating; CPU time per QP solve, median of the rounds:
 
 {markdown_table(["intent", "grasps", "ms per QP solve, cull", "ms per QP solve, no cull", "speed-up",
                  "results bitwise the same"],
                 [[intent, len(all_qpos), culled[intent][0], culled[intent][1], culled[intent][1] / culled[intent][0],
                   culled[intent][2]] for intent in FULL_SIZE_INTENTS])}
+
+## Nearest parts found afresh at every configuration (A/B, warm optimizers, one BLAS thread, the D above)
+
+The contact and guard terms need each object point's nearest hand part. With a candidate
+margin m > 0 the (point, part) pairs that can be nearest are kept while no part has moved
+by more than m, and evaluated again until then (`OptimizeParams.candidate_margin_m`); at
+the default {params.candidate_margin_m * 1e3:g} mm they are those of each configuration alone.
+Against a {AB_CANDIDATE_MARGIN_M * 1e3:g} mm margin, {AB_ROUNDS} rounds each way, alternating; CPU time per QP
+solve, median of the rounds:
+
+{markdown_table(["intent", "grasps", f"ms per QP solve, margin {params.candidate_margin_m * 1e3:g} mm",
+                 f"ms per QP solve, margin {AB_CANDIDATE_MARGIN_M * 1e3:g} mm", "speed-up", "results bitwise the same"],
+                [[intent, len(all_qpos), margins[intent][0], margins[intent][1], margins[intent][1] / margins[intent][0],
+                  margins[intent][2]] for intent in FULL_SIZE_INTENTS])}
 """
     path = write_report("optimize", "optimize: throughput and residuals vs scipy least_squares", body)
     print(path.read_text())
