@@ -80,6 +80,8 @@ report gives the spread and corrects no row by it."""
 AB_ROUNDS = 3
 """Rounds of each A/B on the warm optimizer (the cell cull of hand samples, the candidate
 margin): both variants alternating, so that the host's drift falls on both alike."""
+AB_CHUNK = 4
+"""Grasps each variant of an A/B runs before the other takes its turn."""
 AB_CANDIDATE_MARGIN_M = 0.01
 """The candidate margin that the default (0: each point's nearest part found afresh at
 every configuration) is measured against: the default until 696725a."""
@@ -279,27 +281,38 @@ def cpu_seconds() -> float:
 
 def alternating_ab(variants: dict, qpos: np.ndarray, rounds: int) -> tuple[dict[str, float], bool]:
     """Each named variant, a (warm optimizer, context factory) pair, on every configuration
-    of ``qpos`` (M, nq) inside its context, one BLAS thread, ``rounds`` times, alternating.
+    of ``qpos`` (M, nq) inside its context, one BLAS thread, ``rounds`` times. The variants
+    take turns every :data:`AB_CHUNK` grasps, in an order that flips each turn: the shared
+    host's speed moves within seconds, and turns of a whole D each (5-10 s) put one variant
+    on a faster stretch than the other (the 1d43c92 run, handoff: 0.97x against 1.09-1.10x alternating
+    every 4 grasps).
 
     Returns:
-        (median CPU ms per QP solve of each variant, whether every result (qpos, L, depth,
-        iterations) is bitwise the same for all of them).
+        (median over the rounds of each variant's CPU ms per QP solve, whether every result
+        (qpos, L, depth, iterations) is bitwise the same for all of them).
     """
     from pipeline.threads import one_blas_thread
 
-    per_solve: dict[str, list[float]] = {name: [] for name in variants}
-    found: dict[str, np.ndarray] = {}
+    names = list(variants)
+    per_solve: dict[str, list[float]] = {name: [] for name in names}
+    found: dict[str, list] = {}
     with one_blas_thread():
-        for _, name in itertools.product(range(rounds), variants):
-            optimizer, context = variants[name]
-            with context():
-                start = time.process_time()
-                results = [optimizer.optimize(q) for q in qpos]
-                seconds = time.process_time() - start
-            per_solve[name].append(1e3 * seconds / sum(r.iterations for r in results))
-            found[name] = np.array([np.concatenate([r.qpos, [r.residual, r.penetration_mm, r.iterations]])
-                                    for r in results])
-    records = list(found.values())
+        for _ in range(rounds):
+            seconds, solves = dict.fromkeys(names, 0.0), dict.fromkeys(names, 0)
+            found = {name: [] for name in names}
+            for turn, first in enumerate(range(0, len(qpos), AB_CHUNK)):
+                for name in (names if turn % 2 == 0 else names[::-1]):
+                    optimizer, context = variants[name]
+                    with context():
+                        start = time.process_time()
+                        results = [optimizer.optimize(q) for q in qpos[first:first + AB_CHUNK]]
+                        seconds[name] += time.process_time() - start
+                    solves[name] += sum(r.iterations for r in results)
+                    found[name] += results
+            for name in names:
+                per_solve[name].append(1e3 * seconds[name] / solves[name])
+    records = [np.array([np.concatenate([r.qpos, [r.residual, r.penetration_mm, r.iterations]]) for r in results])
+               for results in found.values()]
     return ({name: float(np.median(times)) for name, times in per_solve.items()},
             all(np.array_equal(records[0], other) for other in records[1:]))
 
@@ -805,8 +818,8 @@ The largest timed callees, intent `{FULL_SIZE_INTENTS[0]}`:
 The penetration task uses only the hand samples within its margin; a grid cell's least node
 distance bounds every interpolated distance in the cell from below, so a sample whose cell
 lies beyond the margin + 2 mm is left out before interpolating it (`ObjectSDF.cell_minima`).
-Without it every sample of a geom near the object is interpolated. {AB_ROUNDS} rounds each way,
-alternating; CPU time per QP solve, median of the rounds:
+Without it every sample of a geom near the object is interpolated. {AB_ROUNDS} rounds, the two
+taking turns every {AB_CHUNK} grasps; CPU time per QP solve, median of the rounds:
 
 {markdown_table(["intent", "grasps", "ms per QP solve, cull", "ms per QP solve, no cull", "speed-up",
                  "results bitwise the same"],
@@ -819,8 +832,8 @@ The contact and guard terms need each object point's nearest hand part. With a c
 margin m > 0 the (point, part) pairs that can be nearest are kept while no part has moved
 by more than m, and evaluated again until then (`OptimizeParams.candidate_margin_m`); at
 the default {params.candidate_margin_m * 1e3:g} mm they are those of each configuration alone.
-Against a {AB_CANDIDATE_MARGIN_M * 1e3:g} mm margin, {AB_ROUNDS} rounds each way, alternating; CPU time per QP
-solve, median of the rounds:
+Against a {AB_CANDIDATE_MARGIN_M * 1e3:g} mm margin, {AB_ROUNDS} rounds, the two taking turns every {AB_CHUNK}
+grasps; CPU time per QP solve, median of the rounds:
 
 {markdown_table(["intent", "grasps", f"ms per QP solve, margin {params.candidate_margin_m * 1e3:g} mm",
                  f"ms per QP solve, margin {AB_CANDIDATE_MARGIN_M * 1e3:g} mm", "speed-up", "results bitwise the same"],
