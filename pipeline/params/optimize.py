@@ -129,8 +129,9 @@ class OptimizeParams:
     measured on bench_optimize's D (mug x Allegro, 122 grasps, the same results bitwise):
     a descent's step moves some part farther than 1 cm nearly every time, so at 1 cm the
     pairs were recomputed at every step anyway, with 2-3 times the pairs to keep and
-    evaluate; 0 ran 1.10x (handoff) and 1.15x (use) as fast with the compiled kernels, and
-    0.93x without them, where the per-call refresh measures every part at every point."""
+    evaluate; 0 ran 1.12x (handoff) and 1.15x (use) as fast with the compiled kernels
+    (optimize.md's A/B at acb0f02), and 0.93x without them, where the per-call refresh
+    measures every part at every point."""
     max_penetration_m: float = 0.002
     """A step that leaves the hand deeper in the object than this, and deeper than before
     the step, is refused like one that raises L (the stage's 2 mm acceptance bound)."""
