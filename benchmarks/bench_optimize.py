@@ -77,6 +77,12 @@ row (one BLAS thread, ~1-2 s): the same work every time, so its rate per CPU-sec
 how far the shared host's speed moves within a run. A second or two does not stand for a
 row's minute (the b1ae597 run: a probe at 0.59x before a row that ran 1.11x faster), so the
 report gives the spread and corrects no row by it."""
+FULL_SIZE_ROUNDS = 3
+"""Runs of each full-size row of the goal (the stage's defaults and the same without the
+certificate), the two taking turns in an order that flips each round. One run is one
+stretch of a shared host whose speed moves 1.5-1.9x within this benchmark (its host
+probes, b1ae597 to acb0f02): the rows give the fastest run, the one its neighbours slowed
+least (timeit's convention), every run's rate beside it, and how many runs met the goal."""
 AB_ROUNDS = 3
 """Rounds of each A/B on the warm optimizer (the cell cull of hand samples, the candidate
 margin): both variants alternating, so that the host's drift falls on both alike."""
@@ -206,6 +212,15 @@ def recheck_deepest(hand, obj, qpos: np.ndarray, dense_mm: np.ndarray) -> np.nda
     if deep.size == 0:
         return np.zeros(0)
     return dense_penetration_mm(hand, obj, qpos[deep], samples_per_cm2=RECHECK_SAMPLES_PER_CM2)
+
+
+def same_grasps(hand, first, again) -> bool:
+    """Whether two optimized sets of the same D hold bitwise the same grasps and scores."""
+    from pipeline.optimize import grasp_qpos
+
+    return (np.array_equal(grasp_qpos(hand, first), grasp_qpos(hand, again))
+            and first.scores.keys() == again.scores.keys()
+            and all(np.array_equal(first.scores[key], again.scores[key]) for key in first.scores))
 
 
 def recheck_cell(finer_mm: np.ndarray) -> str:
@@ -598,29 +613,52 @@ def main() -> None:
         unguarded = dataclasses.replace(uncertified, guard_spacing_m=0.0, hand_edge_spacing_m=0.0)
         full_variants = {"stage": ("", params), "uncertified": (", without the certificate", uncertified),
                          "unguarded": (", without the certificate, guard points or edge samples", unguarded)}
-        probes = {}  # (intent, kind) -> the host probe's grasps per CPU-second just before
-        for (kind, (label, variant)), intent in itertools.product(full_variants.items(), FULL_SIZE_INTENTS):
-            probes[intent, kind] = host_speed(warm, all_qpos[:HOST_PROBE_GRASPS])
+        # The goal's rows run FULL_SIZE_ROUNDS times, taking turns, the unguarded ones once.
+        timed_kinds = ("stage", "uncertified")
+        schedule = [(intent, kind) for turn in range(FULL_SIZE_ROUNDS) for intent in FULL_SIZE_INTENTS
+                    for kind in (timed_kinds if turn % 2 == 0 else timed_kinds[::-1])]
+        schedule += [(intent, "unguarded") for intent in FULL_SIZE_INTENTS]
+        full_runs: dict[tuple[str, str], list[tuple[float, float, float]]] = {}  # (seconds, CPU s, probe)
+        full_results = {}  # (intent, kind) -> the first run's result
+        repeats_same = True
+        for intent, kind in schedule:
+            probe = host_speed(warm, all_qpos[:HOST_PROBE_GRASPS])
             start, cpu = time.perf_counter(), cpu_seconds()
             full = optimize_grasps(obj, contact_maps[intent], full_D, hand, tmp / f"opt_full_{intent}_{kind}",
-                                   variant, seed=0, workers=2)
-            seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
+                                   full_variants[kind][1], seed=0, workers=2)
+            full_runs.setdefault((intent, kind), []).append(
+                (time.perf_counter() - start, cpu_seconds() - cpu, probe))
+            if (intent, kind) in full_results:
+                repeats_same &= same_grasps(hand, full_results[intent, kind], full)
+            else:
+                full_results[intent, kind] = full
+        probes = [run[2] for runs in full_runs.values() for run in runs]
+        for (kind, (label, _)), intent in itertools.product(full_variants.items(), FULL_SIZE_INTENTS):
+            full, runs = full_results[intent, kind], full_runs[intent, kind]
+            seconds, cpu, _ = min(runs)
             full_rates[intent, kind] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             full_qpos = grasp_qpos(hand, full)
             dense = dense_penetration_mm(hand, obj, full_qpos)  # untimed: a check
             recheck = "-" if label else recheck_cell(recheck_deepest(hand, obj, full_qpos, dense))
             certified = full.scores.get("penetration_certified")
+            rates = [len(full_D) / run[0] for run in runs]
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
+                              " / ".join(f"{rate:.1f}" for rate in rates),
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
                               f"{100 * full_decreased.mean():.1f} %", float(full.scores["penetration_mm"].max()),
                               f"{np.median(dense):.2f} / {np.quantile(dense, 0.9):.2f} / {dense.max():.2f}",
                               f"{100 * np.mean(dense > 2.0):.1f} %", recheck,
                               "-" if certified is None else f"{int(certified.sum())} of {len(certified)}",
-                              "met" if len(full_D) / seconds >= 50 else "not met", probes[intent, kind]])
+                              f"{sum(rate >= 50 for rate in rates)} of {len(rates)}",
+                              " / ".join(f"{run[2]:.1f}" for run in runs)])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
                 full_defaults[intent] = (full, seconds)
+        # Each round's stage and uncertified runs of an intent ran back to back: their ratio
+        # is the certificate's cost on the same stretch of the host.
+        certificate_cost = {intent: float(np.median([with_it[0] / without[0] for with_it, without in zip(
+            full_runs[intent, "stage"], full_runs[intent, "uncertified"])])) for intent in FULL_SIZE_INTENTS}
 
         # Looser stops on the same D: the time they save, and which grasps then rank on top
         # (rank's top_k, against the default run's), as the rank and shake stages see them.
@@ -704,22 +742,28 @@ cores for Allegro.
   (goal: 50 grasps/s).
 - Measured at full size in this run: the sampler's default D of the same object and hand
   ({len(full_D)} grasps), every grasp optimized by the stage's `optimize_grasps` on 2 {full_start}ed workers
-  (start-up included), one contact map per intent:
+  (start-up included), one contact map per intent. The first four rows ran {FULL_SIZE_ROUNDS} times each,
+  each intent's row with and without the certificate back to back, in an order that flips
+  each round (the last two once): *seconds*, *grasps/s* and *CPU s* are the fastest run's,
+  the run the shared host slowed least; *every run* gives each run's rate in the order
+  they ran, the goal column how many of them met it. Every repeat's grasps and scores
+  equal its first run's bitwise: {repeats_same}.
 
-{markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)", "median L",
+{markdown_table(["intent", "grasps", "seconds", "grasps/s", "CPU s (with workers)",
+                 "grasps/s, every run", "median L",
                  "mean iterations", "L_grasp decreased", "max penetration mm",
                  "dense depth mm: median / p90 / max", "dense depth > 2 mm",
                  f"1 mm recheck of those > {RECHECK_FROM_MM:g} mm: grasps / max mm / > 2 mm",
-                 "proven within 2 mm (certificate)", "goal >= 50 grasps/s",
-                 "host probe: grasps per CPU-s just before"],
+                 "proven within 2 mm (certificate)", "runs that met the goal of >= 50 grasps/s",
+                 "host probe: grasps per CPU-s just before each run"],
                 full_rows)}
 
   *Host probe*: the warm optimizer above on {HOST_PROBE_GRASPS} grasps of the small D, one BLAS
-  thread, just before the row: the same work each time, so it shows the shared host's speed
-  per row ({min(probes.values()):.1f}-{max(probes.values()):.1f} grasps per CPU-second this run,
-  {max(probes.values()) / min(probes.values()):.2f}x apart). It samples a second or two of a host
-  whose speed changes within a row's minute, so it shows how far the rows' hours differ; it
-  does not correct a row for them.
+  thread, just before each run: the same work each time, so it shows the shared host's speed
+  per run ({min(probes):.1f}-{max(probes):.1f} grasps per CPU-second this run,
+  {max(probes) / min(probes):.2f}x apart). It samples a second or two of a host
+  whose speed changes within a run's minute, so it shows how far the runs' stretches differ; it
+  does not correct a run for them.
 
   *Max penetration* is the optimizer's own measure, which the 2 mm bound holds to: hand
   samples at {params.hand_samples_per_cm2:g} per cm^2 (box edges every {1e3 * params.hand_edge_spacing_m:g} mm) inside the object, and the
@@ -735,11 +779,11 @@ cores for Allegro.
   {", ".join(f"{intent} {int(full_defaults[intent][0].scores['penetration_rerun'].sum())} of {len(full_D)}" for intent in FULL_SIZE_INTENTS)}
   descents here. Timed inside one run, its checks took {100 * certificate_cpu[0] / warm_cpu:.1f} % of the warm
   optimizer's CPU time (1 BLAS thread, the small D above, intent `{FULL_SIZE_INTENTS[0]}`; descents run
-  again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). The full-size rows with and without it are
-  separate runs, and the host's speed changes between them: they took
-  {", ".join(f"{intent} {full_rates[intent, 'uncertified'] / full_rates[intent, 'stage']:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it, this run. Without the guard points and edge samples a part sinks deeper
+  again there: {sum(r.penetration_rerun for r in warm_results)} of {len(warm_results)}). At full size, each round's runs with and without
+  it, back to back, took {", ".join(f"{intent} {certificate_cost[intent]:.2f}x" for intent in FULL_SIZE_INTENTS)} the time with it
+  (the median over the {FULL_SIZE_ROUNDS} rounds). Without the guard points and edge samples a part sinks deeper
   between the samples; they cost {", ".join(f"{intent} {full_rates[intent, 'unguarded'] / full_rates[intent, 'uncertified']:.2f}x" for intent in FULL_SIZE_INTENTS)}
-  (both without the certificate).
+  (both without the certificate; the fastest runs, the unguarded row's only one).
 
 - The warm optimizer's residuals and penetrations equal the 2-worker run's bitwise: {same}
   (worker count and chunking change nothing).
