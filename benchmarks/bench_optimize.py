@@ -632,17 +632,17 @@ def main() -> None:
                 repeats_same &= same_grasps(hand, full_results[intent, kind], full)
             else:
                 full_results[intent, kind] = full
-        probes = [run[2] for runs in full_runs.values() for run in runs]
+        probes = [run[2] for timings in full_runs.values() for run in timings]
         for (kind, (label, _)), intent in itertools.product(full_variants.items(), FULL_SIZE_INTENTS):
-            full, runs = full_results[intent, kind], full_runs[intent, kind]
-            seconds, cpu, _ = min(runs)
+            full, timings = full_results[intent, kind], full_runs[intent, kind]
+            seconds, cpu, _ = min(timings)
             full_rates[intent, kind] = len(full_D) / seconds
             full_decreased = full.scores["l_grasp"] < full.scores["l_grasp_initial"]
             full_qpos = grasp_qpos(hand, full)
             dense = dense_penetration_mm(hand, obj, full_qpos)  # untimed: a check
             recheck = "-" if label else recheck_cell(recheck_deepest(hand, obj, full_qpos, dense))
             certified = full.scores.get("penetration_certified")
-            rates = [len(full_D) / run[0] for run in runs]
+            rates = [len(full_D) / run[0] for run in timings]
             full_rows.append([intent + label, len(full_D), seconds, len(full_D) / seconds, cpu,
                               " / ".join(f"{rate:.1f}" for rate in rates),
                               float(np.median(full.scores["residual"])), float(np.mean(full.scores["iterations"])),
@@ -651,7 +651,7 @@ def main() -> None:
                               f"{100 * np.mean(dense > 2.0):.1f} %", recheck,
                               "-" if certified is None else f"{int(certified.sum())} of {len(certified)}",
                               f"{sum(rate >= 50 for rate in rates)} of {len(rates)}",
-                              " / ".join(f"{run[2]:.1f}" for run in runs)])
+                              " / ".join(f"{run[2]:.1f}" for run in timings)])
             if not label:
                 hand_rows.append(hand_quality_row(f"{HAND}, {intent}", full, seconds, dense))
                 full_defaults[intent] = (full, seconds)
